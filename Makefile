@@ -1,0 +1,39 @@
+# ZVeC: `make demo` and `make test` work on a fresh clone (they set up .venv first).
+PYTHON ?= python3.11
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.zvec-installed
+EXTRAS := dev,sam3,genpc
+DEMO   := demo_out
+
+.PHONY: setup sysdeps test demo clean
+
+setup: $(STAMP)
+
+# open3d's wheel links libusb-1.0 (Debian package libusb-1.0-0).
+sysdeps:
+	@if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0; \
+	  else echo "open3d needs libusb-1.0: run 'sudo apt-get install libusb-1.0-0'" >&2; exit 1; fi; \
+	fi
+
+# torch first, pinned (constraints.txt is the one place for pins): an unpinned torch
+# pulls several GB; then the project with its extras.
+$(STAMP): pyproject.toml constraints.txt | sysdeps
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q -c constraints.txt torch torchvision
+	$(BIN)/pip install -q -c constraints.txt -e '.[$(EXTRAS)]'
+	touch $@
+
+test: setup
+	$(BIN)/python -m pytest
+
+# Until `zvec run` exists, the demo synthesises the sample garage and describes it.
+demo: setup
+	mkdir -p $(DEMO)
+	$(BIN)/zvec synth $(DEMO)/garage.laz --seed 0
+	$(BIN)/zvec info $(DEMO)/garage.laz
+
+clean:
+	rm -rf $(DEMO) .pytest_cache

@@ -1,0 +1,107 @@
+"""The command line: help, info, synth, and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from zvec_core.cli import app, main
+from zvec_core.io import read_cloud
+from zvec_core.synth import load_truth
+
+runner = CliRunner()
+
+
+def run_main(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    out = capsys.readouterr()
+    return info.value.code, out.out, out.err
+
+
+def test_help_lists_the_commands():
+    import typer.main
+
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    commands = set(typer.main.get_command(app).commands)
+    # every command that exists works (tests below); later ones are added when they do
+    assert commands == {"info", "synth", "synth-vehicle"}
+    for command in commands:
+        assert command in result.output
+        sub = runner.invoke(app, [command, "--help"])
+        assert sub.exit_code == 0 and "Usage" in sub.output
+
+
+def test_synth_then_info(tmp_path, capsys):
+    out = tmp_path / "g.laz"
+    code, stdout, _ = run_main(
+        ["synth", str(out), "--seed", "2", "--cars", "3", "--size", "12x10",
+         "--points", "20000", "--outliers", "0.01", "--ramp-slope", "0.02"], capsys)
+    assert code == 0, stdout
+    assert "3 vehicles" in stdout
+    truth = load_truth(out)
+    assert len(truth.vehicles) == 3
+    assert len(read_cloud(out)) == len(truth.label)
+    result = runner.invoke(app, ["info", str(out), "--json"])
+    assert result.exit_code == 0
+    summary = json.loads(result.output)
+    assert summary["points"] == len(truth.label)
+    assert summary["las"]["offsets"] == [537000.0, 4813000.0, 110.0]
+    assert {"intensity", "gps_time"} <= set(summary["attributes"])
+    assert summary["bounds"]["min"][0] == pytest.approx(537000.0, abs=1.0)
+    table = runner.invoke(app, ["info", str(out)])
+    assert table.exit_code == 0 and "points" in table.output and "gps_time" in table.output
+
+
+def test_synth_vehicle(tmp_path, capsys):
+    out = tmp_path / "car.ply"
+    code, stdout, _ = run_main(["synth-vehicle", str(out), "--view", "side", "--points", "2000"],
+                               capsys)
+    assert code == 0
+    assert len(read_cloud(out)) == 2000
+    assert len(read_cloud(tmp_path / "car.complete.ply")) > 10_000
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["info", "{tmp}/missing.laz"], "missing.laz: no such file"),
+        (["info", "{tmp}/bad.ply"], "bad.ply: not a PLY file"),
+        (["info", "{tmp}/notes.txt"], "notes.txt: unknown point-cloud format"),
+        (["synth", "{tmp}/g.xyz"], "g.xyz: unknown point-cloud format"),
+        (["synth", "{tmp}/g.laz", "--size", "ten"], "--size must be 2 numbers"),
+        (["synth", "{tmp}/g.laz", "--size", "4x4"], "too small"),
+        (["synth", "{tmp}/g.laz", "--noise", "-1"], "bad setting noise"),
+        (["synth-vehicle", "{tmp}/c.ply", "--view", "under"], "unknown view"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(tmp_path, capsys, argv, message):
+    (tmp_path / "bad.ply").write_bytes(b"not a ply\n")
+    (tmp_path / "notes.txt").write_text("x")
+    code, stdout, stderr = run_main([a.format(tmp=tmp_path) for a in argv], capsys)
+    assert code == 2
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    assert message in lines[0]
+    assert "Traceback" not in stderr + stdout
+    assert not list(tmp_path.glob("g.*"))  # nothing half-written
+
+
+def test_usage_error_exit_2(capsys):
+    code, _, stderr = run_main(["info"], capsys)
+    assert code == 2
+    assert "Missing argument" in stderr
+
+
+def test_info_on_ply(tmp_path):
+    from zvec_core.cloud import PointCloud
+    from zvec_core.io import write_cloud
+
+    path = write_cloud(tmp_path / "p.ply", PointCloud(np.eye(3), attributes={"s": np.arange(3.0)}))
+    result = runner.invoke(app, ["info", str(path)])
+    assert result.exit_code == 0
+    assert "ply" in result.output and "3" in result.output

@@ -1,0 +1,50 @@
+"""Domain errors of ZVeC.
+
+Every error a user can cause by handing ZVeC a bad file or a bad setting derives from
+:class:`ZvecError`. The message is written for the person at the terminal: it names the
+file (when there is one) and the problem, in one line. The CLI prints ``str(error)`` on
+stderr and exits with code 2; no traceback.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+class ZvecError(Exception):
+    """Base class of all ZVeC errors a user can act on."""
+
+    exit_code = 2
+
+    def __init__(self, message: str, path: str | os.PathLike | None = None):
+        self.path = None if path is None else os.fspath(path)
+        self.problem = message
+        super().__init__(f"{self.path}: {message}" if self.path else message)
+
+
+class InputError(ZvecError):
+    """A point-cloud file that cannot be used as it is."""
+
+
+class UnsupportedFormatError(InputError):
+    """The file's extension names no format ZVeC reads or writes."""
+
+
+class CorruptFileError(InputError):
+    """Wrong magic bytes, a truncated body, or a header that contradicts the body."""
+
+
+class EmptyCloudError(InputError):
+    """The file holds zero points."""
+
+
+class InvalidCoordinatesError(InputError):
+    """Some coordinates are NaN or infinite."""
+
+
+class FileAccessError(InputError):
+    """The file is missing, a directory, or not readable/writable."""
+
+
+class ConfigError(ZvecError):
+    """A setting that is out of range or inconsistent."""

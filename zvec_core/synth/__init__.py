@@ -1,0 +1,16 @@
+"""Synthetic garage scans and single-vehicle partial scans, with ground truth."""
+
+from ._garage import GarageConfig, GarageScan, make_garage
+from ._scanner import BACKGROUND, CLASSES, OUTLIER
+from ._vehicles import BODY_TYPES
+
+__all__ = ["BACKGROUND", "BODY_TYPES", "CLASSES", "GarageConfig", "GarageScan", "OUTLIER",
+           "make_garage"]
+
+from ._partial import VIEWS, PartialVehicle, make_partial_vehicle  # noqa: E402
+
+__all__ += ["PartialVehicle", "VIEWS", "make_partial_vehicle"]
+
+from ._truth import GroundTruth, load_truth, save_scan, sidecar_paths  # noqa: E402
+
+__all__ += ["GroundTruth", "load_truth", "save_scan", "sidecar_paths"]
