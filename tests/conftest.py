@@ -7,12 +7,12 @@ import pytest
 
 from zvec_core.synth import GarageConfig, make_garage
 
-SMALL = dict(size=(20.0, 15.0), cars=10, points=300_000, clutter=4, ducts=2)
+SMALL = dict(size=(20.0, 15.0), cars=10, points=900_000, clutter=4, ducts=2)
 
 
 @pytest.fixture(scope="session")
 def small_garage():
-    """A 20 m × 15 m level (two rows, one of them angled), 10 vehicles, ~300 k points."""
+    """A 20 m × 15 m level (two rows, one of them angled), 10 vehicles, ~900 k points (the default scan density)."""
     return make_garage(GarageConfig(seed=7, **SMALL))
 
 

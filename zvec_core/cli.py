@@ -201,6 +201,49 @@ def synth_vehicle(
     )
 
 
+@app.command()
+def preprocess(
+    scan: Path = typer.Argument(..., help="Scan to clean (.las .laz .ply .pcd .parquet)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Cleaned cloud to write; format from the extension (LAS in, LAS/LAZ out keeps scale/offset and every attribute)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML/JSON settings; its [preprocess] table (planes, band, denoise) is used."),
+    record: Optional[Path] = typer.Option(None, "--record", help="Also write the stage record (planes, counts, seconds) as JSON here."),
+) -> None:
+    """Remove floor, ceiling and everything above 2 m, then outliers (paper §Data Preprocessing).
+
+    Fits the ground (and ceiling, if any) plane, keeps the height band above the ground
+    (ramps and tilted scans included) and removes outliers by SOR + ROR on a voxel copy,
+    mapped back to the dense points. Original indices and attributes are kept.
+    """
+    from .config import PreprocessConfig, stage_config
+    from .io import atomic_write, format_of, read_cloud, write_cloud
+    from .preprocess import preprocess as run_preprocess
+
+    format_of(out)
+    cfg = stage_config(PreprocessConfig, config, "preprocess")
+    cloud = read_cloud(scan)
+    with console.status(f"[bold]preprocessing {len(cloud):,} points…", spinner="dots"):
+        cleaned, rec = run_preprocess(cloud, cfg)
+    if len(cleaned) == 0:
+        raise ConfigError(f"{scan}: nothing left after preprocessing (is the height band right?)")
+    write_cloud(out, cleaned)
+    if record is not None:
+        with atomic_write(record) as f:
+            f.write(rec.model_dump_json(indent=1).encode())
+    c = rec.counts
+    table = Table(title=f"{scan} → {out}", show_header=False, title_justify="left")
+    g = rec.ground
+    table.add_row("ground", f"normal ({g.normal[0]:+.4f}, {g.normal[1]:+.4f}, {g.normal[2]:+.4f}), "
+                  f"tilt {rec.tilt_deg:.2f}°, rmse {100 * g.rmse:.2f} cm")
+    table.add_row("ceiling", "none found" if rec.ceiling is None else f"{rec.ceiling_height:.3f} m above ground")
+    table.add_row("input", f"{c['input']:,}")
+    table.add_row("floor and below", f"-{c['ground_and_below']:,}")
+    table.add_row(f"above {cfg.band.max_height:g} m", f"-{c['above_band']:,}")
+    table.add_row("outliers (denoise)", f"-{c['denoise_removed']:,} ({c['outlier_voxels']:,} of {c['voxels']:,} voxels)")
+    table.add_row("output", f"{c['output']:,}")
+    table.add_row("seconds", f"{rec.seconds['total']:.2f}")
+    console.print(table)
+
+
 def _first_error(exc: Exception) -> str:
     errors = getattr(exc, "errors", None)
     if callable(errors):

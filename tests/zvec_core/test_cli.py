@@ -29,7 +29,7 @@ def test_help_lists_the_commands():
     assert result.exit_code == 0
     commands = set(typer.main.get_command(app).commands)
     # every command that exists works (tests below); later ones are added when they do
-    assert commands == {"info", "synth", "synth-vehicle"}
+    assert commands == {"info", "preprocess", "synth", "synth-vehicle"}
     for command in commands:
         assert command in result.output
         sub = runner.invoke(app, [command, "--help"])
@@ -77,11 +77,19 @@ def test_synth_vehicle(tmp_path, capsys):
         (["synth", "{tmp}/g.laz", "--size", "4x4"], "too small"),
         (["synth", "{tmp}/g.laz", "--noise", "-1"], "bad setting noise"),
         (["synth-vehicle", "{tmp}/c.ply", "--view", "under"], "unknown view"),
+        (["preprocess", "{tmp}/missing.laz", "--out", "{tmp}/g.laz"], "missing.laz: no such file"),
+        (["preprocess", "{tmp}/bad.ply", "--out", "{tmp}/g.laz"], "bad.ply: not a PLY file"),
+        (["preprocess", "{tmp}/bad.ply", "--out", "{tmp}/g.laz", "--config", "{tmp}/neg.toml"],
+         "bad setting denoise.ror_radius"),
+        (["preprocess", "{tmp}/bad.ply", "--out", "{tmp}/g.laz", "--config", "{tmp}/broken.toml"],
+         "broken.toml: cannot parse"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(tmp_path, capsys, argv, message):
     (tmp_path / "bad.ply").write_bytes(b"not a ply\n")
     (tmp_path / "notes.txt").write_text("x")
+    (tmp_path / "neg.toml").write_text("[preprocess.denoise]\nror_radius = -0.2\n")
+    (tmp_path / "broken.toml").write_text("[preprocess\n")
     code, stdout, stderr = run_main([a.format(tmp=tmp_path) for a in argv], capsys)
     assert code == 2
     lines = stderr.strip().splitlines()
@@ -105,3 +113,26 @@ def test_info_on_ply(tmp_path):
     result = runner.invoke(app, ["info", str(path)])
     assert result.exit_code == 0
     assert "ply" in result.output and "3" in result.output
+
+
+def test_preprocess_command_writes_cleaned_las(tmp_path, capsys):
+    from zvec_core.synth import GarageConfig, make_garage, save_scan
+
+    g = make_garage(GarageConfig(seed=4, size=(14.0, 11.0), cars=4, points=150_000,
+                                 surface_density=20))
+    scan = save_scan(g, tmp_path / "g.laz")["scan"]
+    (tmp_path / "cfg.toml").write_text("[preprocess.band]\nmax_height = 1.5\n")
+    out = tmp_path / "clean.laz"
+    code, stdout, stderr = run_main(["preprocess", str(scan), "--out", str(out), "--config",
+                                     str(tmp_path / "cfg.toml"), "--record",
+                                     str(tmp_path / "rec.json")], capsys)
+    assert code == 0, stderr
+    assert "ground" in stdout and "output" in stdout
+    cleaned, original = read_cloud(out), read_cloud(scan)
+    rec = json.loads((tmp_path / "rec.json").read_text())
+    assert len(cleaned) == rec["counts"]["output"] > 1000
+    assert cleaned.meta["las"]["offsets"] == original.meta["las"]["offsets"]
+    assert set(cleaned.attributes) == set(original.attributes)
+    n = np.asarray(rec["ground"]["normal"])  # the plane is in the input's local frame
+    h = (cleaned.world - rec["origin"]) @ n - rec["ground"]["d"]
+    assert h.max() <= 1.5 + 1e-3 and h.min() > 0.05 - 1e-3  # band from the config file

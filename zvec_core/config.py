@@ -1,0 +1,126 @@
+"""Settings as data: one frozen pydantic model per stage, composed into the run config.
+
+Each field carries its unit and, where the paper gives one, the paper's default (cited);
+other defaults are ours and say why. The run config is written into the manifest and
+hashed into cache keys, so every setting that changes a result lives here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from .errors import ConfigError, FileAccessError
+
+
+class _Stage(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class PlaneConfig(_Stage):
+    """Ground/ceiling plane estimation (paper §Data Preprocessing: Z-histogram slicing +
+    RANSAC on the lowest and highest dense slices)."""
+
+    tile_size: float = Field(2.0, gt=0, description="m; xy tiles for the up-axis seeds")
+    seed_percentile: float = Field(
+        2.0, ge=0, le=50, description="%; per-tile low height percentile used as ground seed"
+    )
+    histogram_bin: float = Field(0.05, gt=0, description="m; height histogram bin width")
+    dense_fraction: float = Field(
+        0.1, gt=0, le=1, description="a slice is dense with ≥ this share of the fullest bin"
+    )
+    slab: float = Field(0.15, gt=0, description="m; half-thickness of the slab fitted around a slice")
+    ransac_threshold: float = Field(0.02, gt=0, description="m; RANSAC inlier distance")
+    ransac_iterations: int = Field(500, ge=10, description="RANSAC hypotheses")
+    ransac_sample: int = Field(50_000, ge=100, description="points scored per hypothesis (subsample)")
+    min_ceiling_coverage: float = Field(
+        0.3, ge=0, le=1, description="share of floor tiles a ceiling must cover to count"
+    )
+    max_ceiling_angle_deg: float = Field(5.0, gt=0, le=45, description="°; ceiling ∥ ground check")
+    min_ceiling_height: float = Field(2.1, gt=0, description="m above ground; lower slices are not a ceiling")
+    seed: int = Field(0, description="RANSAC random seed (results are deterministic)")
+
+
+class BandConfig(_Stage):
+    """Height band measured from the fitted ground plane (not from absolute z)."""
+
+    min_height: float = Field(
+        0.05, ge=0, description="m; ε above ground: floor points and their noise go (ours: 5σ of 1 cm)"
+    )
+    max_height: float = Field(
+        2.0, gt=0, description="m; paper: removes points above a vehicle height of 2 m"
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.max_height <= self.min_height:
+            raise ValueError(
+                f"max_height {self.max_height} m must exceed min_height {self.min_height} m"
+            )
+        return self
+
+
+class DenoiseConfig(_Stage):
+    """Decoupled denoising: ROR and SOR on a voxel-downsampled copy, outliers mapped back
+    to the dense cloud by one bulk radius query (paper Eq. 1, intent). The paper gives no
+    values; ours were chosen on synthetic garages with injected outliers (grid over voxel,
+    SOR ratio, ROR radius/count; README "Preprocessing"): 10 cm voxels even out the
+    scanner's range-dependent density, which is what makes a global SOR threshold work."""
+
+    voxel_size: float = Field(0.1, gt=0, description="m; voxel of the downsampled copy")
+    sor: bool = Field(True, description="run Statistical Outlier Removal")
+    sor_neighbors: int = Field(20, ge=2, description="SOR k, the point itself included (= Open3D nb_neighbors)")
+    sor_std_ratio: float = Field(3.0, gt=0, description="SOR: outlier if mean kNN distance > μ + ratio·σ")
+    ror: bool = Field(True, description="run Radius Outlier Removal")
+    ror_radius: float = Field(0.2, gt=0, description="m; ROR search radius")
+    ror_min_points: int = Field(
+        2, ge=0, description="ROR: outlier with fewer other points within the radius (= Open3D nb_points)"
+    )
+    expansion_radius: float = Field(
+        0.05, gt=0, description="m; r of Eq. 1: dense points this close to a detected outlier go"
+    )
+
+
+class PreprocessConfig(_Stage):
+    planes: PlaneConfig = PlaneConfig()
+    band: BandConfig = BandConfig()
+    denoise: DenoiseConfig = DenoiseConfig()
+
+
+def load_config(model: type[BaseModel], data: dict | None = None, **overrides) -> BaseModel:
+    """Build ``model`` from a dict, raising :class:`ConfigError` with a readable message."""
+    try:
+        return model.model_validate({**(data or {}), **overrides})
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first.get("loc", ())) or model.__name__
+        raise ConfigError(f"bad setting {where}: {first.get('msg')}") from None
+
+
+def read_config_file(path: str | os.PathLike) -> dict:
+    """Settings from a ``.toml`` or ``.json`` file, as a dict (errors name the file)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileAccessError("no such config file", path)
+    text = path.read_text()
+    try:
+        if path.suffix.lower() == ".toml":
+            return tomllib.loads(text)
+        if path.suffix.lower() == ".json":
+            return json.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot parse ({exc})") from None
+    raise ConfigError(f"{path}: config files are .toml or .json")
+
+
+def stage_config(model: type[BaseModel], path: str | os.PathLike | None, section: str) -> BaseModel:
+    """``model`` from ``[section]`` of a config file (or the whole file if it has no such
+    section); the defaults when ``path`` is None."""
+    if path is None:
+        return model()
+    data = read_config_file(path)
+    return load_config(model, data.get(section, data))
