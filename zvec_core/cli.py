@@ -244,6 +244,123 @@ def preprocess(
     console.print(table)
 
 
+@app.command()
+def segment(
+    scan: Path = typer.Argument(..., help="Scan to segment (.las .laz .ply .pcd .parquet)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for segments.json, bev.png, bev_instances.png and instances/<id>/partial.ply."),
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML/JSON settings: [preprocess], [segment], [filter] tables."),
+    segmenter: Optional[str] = typer.Option(None, help="classical (default, CPU) or sam3 (GPU, gated weights)."),
+) -> None:
+    """Find the vehicles: preprocess, BEV rasterise, segment, filter (paper Eq. 2).
+
+    Accepted vehicles are written as PLY (double xyz, all attributes, point_index into the
+    scan); rejected candidates are listed with their reason. Look at bev_instances.png.
+    """
+    from .bev import rasterize
+    from .config import FilterConfig, PreprocessConfig, SegmentConfig, read_config_file, load_config
+    from .figures import save_bev, save_bev_instances
+    from .instances import lift_and_filter
+    from .io import file_sha256, format_of, read_cloud
+    from .preprocess import preprocess as run_preprocess
+    from .rundir import SEGMENTS_SCHEMA, write_instance_partial, write_json
+    from .segment import get_segmenter
+
+    data = read_config_file(config) if config else {}
+    seg_data = dict(data.get("segment", {}))
+    if segmenter:
+        seg_data["backend"] = segmenter
+    p_cfg = load_config(PreprocessConfig, data.get("preprocess", {}))
+    s_cfg = load_config(SegmentConfig, seg_data)
+    f_cfg = load_config(FilterConfig, data.get("filter", {}))
+    fmt = format_of(scan)
+    cloud = read_cloud(scan)
+    seg_impl = get_segmenter(s_cfg)
+    if s_cfg.backend == "sam3":
+        seg_impl.load()  # fail before any work if the weights are absent
+    out.mkdir(parents=True, exist_ok=True)
+    stages = {}
+    with console.status(f"[bold]preprocessing {len(cloud):,} points…", spinner="dots"):
+        cleaned, rec = run_preprocess(cloud, p_cfg)
+    stages["preprocess"] = json.loads(rec.model_dump_json())
+    with console.status("[bold]segmenting the bird's-eye view…", spinner="dots"):
+        t0 = time.perf_counter()
+        bev = rasterize(cleaned.xyz, rec.ground, resolution=s_cfg.resolution,
+                        band=(p_cfg.band.min_height, p_cfg.band.max_height))
+        masks = seg_impl.segment(bev)
+        instances = lift_and_filter(cleaned.xyz, bev, masks, rec.ground, f_cfg)
+        stages["segment"] = {"seconds": round(time.perf_counter() - t0, 3), "backend": s_cfg.backend,
+                             "masks": len(masks), "image_px": list(bev.shape)}
+    records = []
+    for inst in instances:
+        files = {}
+        if inst.accepted:
+            files["partial"] = write_instance_partial(out, inst.id, cleaned, inst.indices)
+        records.append({"id": inst.id, "status": "accepted" if inst.accepted else "rejected",
+                        "reason": inst.reason, "n_points": inst.stats.n_points,
+                        "score": round(inst.score, 4), "stats": inst.stats.model_dump(),
+                        "files": files})
+    save_bev(out / "bev.png", bev)
+    save_bev_instances(out / "bev_instances.png", bev, instances)
+    n_acc = sum(r["status"] == "accepted" for r in records)
+    write_json(out / "segments.json", {
+        "schema": SEGMENTS_SCHEMA,
+        "input": {"path": str(scan), "sha256": file_sha256(scan), "points": len(cloud), "format": fmt},
+        "config": {"preprocess": p_cfg.model_dump(), "segment": s_cfg.model_dump(),
+                   "filter": f_cfg.model_dump()},
+        "stages": stages,
+        "instances": records,
+        "summary": {"accepted": n_acc, "rejected": len(records) - n_acc},
+    })
+    console.print(f"[green]{n_acc} vehicles[/] found, {len(records) - n_acc} candidates rejected "
+                  f"({stages['segment']['seconds']:.2f} s segmenting); see {out / 'bev_instances.png'}")
+
+
+@app.command("eval")
+def evaluate(
+    run: Path = typer.Argument(..., help="Run or segmentation folder (manifest.json or segments.json)."),
+    truth: Path = typer.Option(..., "--truth", help="Ground truth: the scan's .truth.json (or the scan itself)."),
+    iou: float = typer.Option(0.5, help="IoU at which a found vehicle matches a true one."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+) -> None:
+    """Score found vehicles against ground truth: instance precision, recall, mean IoU.
+
+    Scored over scan points within the height band (true ground plane), which is what
+    segmentation can see; IoU ≥ 0.5 matches are unique.
+    """
+    from .metrics import instance_scores
+    from .rundir import instance_point_indices, read_instances
+    from .synth import load_truth
+
+    doc, insts = read_instances(run)
+    gt = load_truth(truth)
+    if doc.get("input", {}).get("points") not in (None, len(gt.label)):
+        raise ConfigError(f"{truth}: truth has {len(gt.label)} points but the run's input had "
+                          f"{doc['input']['points']}")
+    found = [instance_point_indices(run, i) for i in insts if i.get("status") != "rejected"]
+    band = doc.get("config", {}).get("preprocess", {}).get("band", {})
+    lo, hi = band.get("min_height", 0.05), band.get("max_height", 2.0)
+    from .io import read_cloud
+
+    scan = read_cloud(doc["input"]["path"]) if Path(doc["input"]["path"]).is_file() else None
+    domain = None
+    if scan is not None:
+        g = gt.planes["ground"]
+        h = (scan.world - gt.origin) @ np.asarray(g["normal"]) - g["d"]
+        domain = np.flatnonzero((h > lo) & (h <= hi))
+    s = instance_scores(found, gt.label, domain=domain, iou_threshold=iou)
+    if as_json:
+        typer.echo(json.dumps({k: v for k, v in s.items() if k != "matches"}, indent=1))
+        return
+    table = Table(title=f"{run} vs {truth}", show_header=False, title_justify="left")
+    table.add_row("vehicles (truth)", str(s["n_truth"]))
+    table.add_row("found", str(s["n_predicted"]))
+    table.add_row("matched (IoU ≥ %.2f)" % iou, str(s["tp"]))
+    table.add_row("precision", f"{s['precision']:.3f}")
+    table.add_row("recall", f"{s['recall']:.3f}")
+    table.add_row("mean IoU of matches", f"{s['mean_iou']:.3f}")
+    console.print(table)
+
+
 def _first_error(exc: Exception) -> str:
     errors = getattr(exc, "errors", None)
     if callable(errors):

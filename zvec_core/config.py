@@ -12,6 +12,8 @@ import os
 import tomllib
 from pathlib import Path
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .errors import ConfigError, FileAccessError
@@ -83,6 +85,89 @@ class DenoiseConfig(_Stage):
     expansion_radius: float = Field(
         0.05, gt=0, description="m; r of Eq. 1: dense points this close to a detected outlier go"
     )
+
+
+class ClassicalSegmenterConfig(_Stage):
+    """The weight-free BEV segmenter (ours): elevated-pixel mask, closing, hole filling,
+    distance-transform watershed that over-splits, then merging of pieces whose union
+    still fits one vehicle's footprint."""
+
+    min_height: float = Field(0.3, ge=0, description="m; pixels whose top point is this high are 'elevated'")
+    open_radius: float = Field(
+        0.2, ge=0, description="m; structures thinner than 2r and longer than a vehicle are walls"
+    )
+    close_radius: float = Field(
+        0.15, ge=0, description="m; closing radius: bridges sparse returns, never a 0.4 m gap (≤ 2r)"
+    )
+    max_hole_area: float = Field(12.0, ge=0, description="m²; holes up to this (unseen roofs) are filled")
+    min_roof_width: float = Field(
+        0.7, ge=0, description="m; longer holes narrower than this are gaps between cars, not roofs"
+    )
+    min_area: float = Field(0.5, ge=0, description="m²; smaller blobs are dropped before splitting")
+    peak_min_distance: float = Field(0.8, gt=0, description="m; spacing of watershed markers")
+    peak_min_depth: float = Field(
+        0.1, gt=0, description="m; a marker must lie this deep inside the blob (distance transform)"
+    )
+    merge_max_length: float = Field(6.0, gt=0, description="m; merged footprint length limit")
+    merge_max_width: float = Field(2.6, gt=0, description="m; merged footprint width limit (two cars side by side are ≥ 3.8 m)")
+    merge_max_gap: float = Field(1.5, ge=0, description="m; pieces farther apart are never merged")
+    merge_min_fill: float = Field(
+        0.4, ge=0, le=1, description="merged pieces must fill this share of their footprint box"
+    )
+
+
+class Sam3SegmenterConfig(_Stage):
+    """SAM 3 through Hugging Face transformers (text prompt; GPU workers)."""
+
+    model: str = Field("facebook/sam3", description="model id or local path (gated weights)")
+    prompt: str = Field("car", description="text prompt (paper: 'car')")
+    device: str = Field("auto", description="'auto' (cuda if available), 'cuda', 'cpu', …")
+    dtype: Literal["auto", "float32", "float16", "bfloat16"] = Field(
+        "auto", description="'auto': bfloat16 on GPU, float32 on CPU"
+    )
+    tile: int = Field(1008, ge=64, description="px; tile edge fed to the model (SAM 3 input 1008)")
+    overlap: int = Field(160, ge=0, description="px; tile overlap (≥ one car length at 5 cm is 100 px)")
+    batch_size: int = Field(4, ge=1, description="tiles per forward pass")
+    score_threshold: float = Field(0.5, ge=0, le=1, description="keep masks scoring above (object × presence)")
+    mask_threshold: float = Field(0.5, ge=0, le=1, description="mask logit probability threshold")
+    merge_iou: float = Field(0.5, gt=0, le=1, description="masks from different tiles with IoU ≥ this merge")
+    min_area_px: int = Field(50, ge=0, description="drop masks smaller than this")
+
+    @model_validator(mode="after")
+    def _overlap(self):
+        if self.overlap >= self.tile:
+            raise ValueError(f"overlap {self.overlap} px must be smaller than tile {self.tile} px")
+        return self
+
+
+class SegmentConfig(_Stage):
+    backend: Literal["classical", "sam3"] = Field("classical", description="segmenter backend")
+    resolution: float = Field(0.05, gt=0, description="m; BEV grid Δr (paper default 5 cm)")
+    classical: ClassicalSegmenterConfig = ClassicalSegmenterConfig()
+    sam3: Sam3SegmenterConfig = Sam3SegmenterConfig()
+
+
+class FilterConfig(_Stage):
+    """Geometric filter, paper Eq. 2 (n_min, h_min ≤ H ≤ h_max, L ≤ l_max, ρ ≥ τ_ratio,
+    σ_z ≥ τ_std); the paper prints no values — ours suit cars, vans and pickups. We add
+    l_min: Eq. 2 alone keeps a pillar (tall, many points, vertical spread)."""
+
+    n_min: int = Field(300, ge=1, description="minimum points")
+    h_min: float = Field(1.1, ge=0, description="m; lowest allowed top height (bins, cones, boxes are lower)")
+    h_max: float = Field(2.3, gt=0, description="m; highest allowed top height")
+    l_min: float = Field(1.5, ge=0, description="m; shortest allowed footprint length (ours; rejects pillars)")
+    l_max: float = Field(6.5, gt=0, description="m; longest allowed footprint length")
+    elevated_height: float = Field(0.5, ge=0, description="m; a point is 'elevated' above this height")
+    tau_ratio: float = Field(0.3, ge=0, le=1, description="minimum share of elevated points ρ")
+    tau_std: float = Field(0.15, ge=0, description="m; minimum vertical standard deviation σ_z")
+
+    @model_validator(mode="after")
+    def _ranges(self):
+        if self.h_max <= self.h_min:
+            raise ValueError(f"h_max {self.h_max} m must exceed h_min {self.h_min} m")
+        if self.l_max <= self.l_min:
+            raise ValueError(f"l_max {self.l_max} m must exceed l_min {self.l_min} m")
+        return self
 
 
 class PreprocessConfig(_Stage):

@@ -48,3 +48,7 @@ class FileAccessError(InputError):
 
 class ConfigError(ZvecError):
     """A setting that is out of range or inconsistent."""
+
+
+class ModelUnavailableError(ZvecError):
+    """A model backend cannot run: its extra is not installed or its weights are absent."""

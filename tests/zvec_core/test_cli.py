@@ -29,7 +29,7 @@ def test_help_lists_the_commands():
     assert result.exit_code == 0
     commands = set(typer.main.get_command(app).commands)
     # every command that exists works (tests below); later ones are added when they do
-    assert commands == {"info", "preprocess", "synth", "synth-vehicle"}
+    assert commands == {"eval", "info", "preprocess", "segment", "synth", "synth-vehicle"}
     for command in commands:
         assert command in result.output
         sub = runner.invoke(app, [command, "--help"])
@@ -136,3 +136,27 @@ def test_preprocess_command_writes_cleaned_las(tmp_path, capsys):
     n = np.asarray(rec["ground"]["normal"])  # the plane is in the input's local frame
     h = (cleaned.world - rec["origin"]) @ n - rec["ground"]["d"]
     assert h.max() <= 1.5 + 1e-3 and h.min() > 0.05 - 1e-3  # band from the config file
+
+
+def test_segment_then_eval(tmp_path, capsys):
+    from zvec_core.synth import GarageConfig, make_garage, save_scan
+
+    g = make_garage(GarageConfig(seed=7, size=(20.0, 15.0), cars=10, points=900_000,
+                                 surface_density=20))
+    scan = save_scan(g, tmp_path / "g.laz")["scan"]
+    out = tmp_path / "seg"
+    code, stdout, stderr = run_main(["segment", str(scan), "--out", str(out)], capsys)
+    assert code == 0, stderr
+    doc = json.loads((out / "segments.json").read_text())
+    accepted = [i for i in doc["instances"] if i["status"] == "accepted"]
+    assert len(accepted) >= 9
+    assert all(i["reason"] for i in doc["instances"] if i["status"] == "rejected")
+    for name in ("bev.png", "bev_instances.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    part = read_cloud(out / accepted[0]["files"]["partial"])
+    assert "point_index" in part.attributes and "intensity" in part.attributes
+    code, stdout, _ = run_main(["eval", str(out), "--truth", str(scan), "--json"], capsys)
+    scores = json.loads(stdout)
+    assert scores["recall"] >= 0.9 and scores["precision"] >= 0.9 and scores["mean_iou"] > 0.9
+    code, _, stderr = run_main(["eval", str(tmp_path), "--truth", str(scan)], capsys)
+    assert code == 2 and "not a ZVeC run directory" in stderr

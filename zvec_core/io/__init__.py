@@ -26,6 +26,7 @@ from ._ply import read_ply, write_ply
 
 __all__ = [
     "FORMATS",
+    "file_sha256",
     "atomic_write",
     "cloud_to_table",
     "format_of",
@@ -103,3 +104,14 @@ def write_cloud(path: str | os.PathLike, cloud: PointCloud) -> Path:
     else:
         write_parquet(path, cloud)
     return path
+
+
+def file_sha256(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
+    """Hex SHA-256 of a file's bytes, streamed."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()

@@ -1,0 +1,89 @@
+"""Segmentation benchmark: classical BEV backend on synthetic garages (target P, R ≥ 0.97).
+
+    .venv/bin/python -m benchmarks.segment [--seeds 0 1 2 3 4 5] [--set classical.close_radius=0.1]
+
+Each garage is the default 36 m × 30 m level with 30 vehicles (perpendicular rows
+nose-in/nose-out, one row of 60° angled bays, neighbours down to 0.4 m apart); odd seeds
+are ramps (3 % slope, no ceiling on seed 3), seed 4 is tilted 3°. Scored over the points
+that reached segmentation (after preprocessing), IoU ≥ 0.5 matches. Also times the
+rasteriser on a 10 M-point cloud (target ≤ 2 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from zvec_core.bev import rasterize
+from zvec_core.config import FilterConfig, SegmentConfig, load_config
+from zvec_core.instances import lift_and_filter
+from zvec_core.metrics import instance_scores
+from zvec_core.preprocess import Plane, preprocess
+from zvec_core.segment import get_segmenter
+from zvec_core.synth import GarageConfig, make_garage
+
+from ._util import markdown_table
+
+SCENES = {0: {}, 1: {"ramp_slope": 0.03}, 2: {}, 3: {"ramp_slope": -0.03, "ceiling": False},
+          4: {"tilt_deg": 3.0}, 5: {"ramp_slope": 0.03}}
+
+
+def _settings(pairs: list[str]) -> dict:
+    out: dict = {}
+    for pair in pairs:
+        key, value = pair.split("=", 1)
+        node = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = float(value) if value.replace(".", "", 1).lstrip("-").isdigit() else value
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(SCENES))
+    ap.add_argument("--set", nargs="*", default=[], help="segment config overrides key=value")
+    ap.add_argument("--no-raster-timing", action="store_true")
+    args = ap.parse_args()
+    seg_cfg = load_config(SegmentConfig, _settings(args.set))
+    segmenter = get_segmenter(seg_cfg)
+    rows, totals = [], []
+    for seed in args.seeds:
+        opts = SCENES.get(seed % len(SCENES), {})
+        g = make_garage(GarageConfig(seed=seed, surface_density=20, **opts))
+        cleaned, rec = preprocess(g.cloud)
+        t0 = time.perf_counter()
+        bev = rasterize(cleaned.xyz, rec.ground, resolution=seg_cfg.resolution)
+        masks = segmenter.segment(bev)
+        inst = lift_and_filter(cleaned.xyz, bev, masks, rec.ground, FilterConfig())
+        seconds = time.perf_counter() - t0
+        accepted = [cleaned.index[i.indices] for i in inst if i.accepted]
+        s = instance_scores(accepted, g.label, domain=cleaned.index)
+        totals.append(s)
+        desc = ", ".join(f"{k}={v}" for k, v in opts.items()) or "flat"
+        rows.append([seed, desc, len(g.cloud), s["n_truth"], s["n_predicted"], s["tp"],
+                     round(s["precision"], 3), round(s["recall"], 3), round(s["mean_iou"], 3),
+                     len(inst) - len(accepted), round(seconds, 2)])
+    tp = sum(s["tp"] for s in totals)
+    npred = sum(s["n_predicted"] for s in totals)
+    ntruth = sum(s["n_truth"] for s in totals)
+    miou = np.mean([m[2] for s in totals for m in s["matches"]])
+    rows.append(["all", "", "", ntruth, npred, tp, round(tp / npred, 3), round(tp / ntruth, 3),
+                 round(float(miou), 3), "", ""])
+    print(markdown_table(["seed", "scene", "points", "vehicles", "predicted", "matched",
+                          "precision", "recall", "mean IoU", "rejected", "BEV+segment+filter s"],
+                         rows))
+    if not args.no_raster_timing:
+        rng = np.random.default_rng(0)
+        xyz = rng.random((10_000_000, 3)) * [60.0, 50.0, 2.0]
+        t0 = time.perf_counter()
+        rasterize(xyz, Plane(normal=(0.0, 0.0, 1.0), d=0.0))
+        t = time.perf_counter() - t0
+        print(f"\nrasterise 10 M points at 5 cm: {t:.2f} s (target 2 s, ratio {t / 2:.2f})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,216 @@
+"""BEV rasteriser, classical segmenter, SAM 3 backend (tiny random model), filter, scoring."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from zvec_core.bev import gather_csr, leveling_rotation, pseudo_colour, rasterize
+from zvec_core.config import FilterConfig, SegmentConfig, Sam3SegmenterConfig, load_config
+from zvec_core.errors import ConfigError, ModelUnavailableError
+from zvec_core.instances import check, instance_stats, lift_and_filter
+from zvec_core.metrics import instance_scores
+from zvec_core.preprocess import Plane, preprocess
+from zvec_core.segment import get_segmenter
+from zvec_core.segment._sam3 import Sam3Segmenter, _crop, merge_masks, tile_origins
+from zvec_core.synth import CLASSES, GarageConfig, make_garage
+
+FLAT = Plane(normal=(0.0, 0.0, 1.0), d=0.0)
+
+
+@pytest.fixture(scope="module")
+def segmented(small_garage):
+    cleaned, rec = preprocess(small_garage.cloud)
+    bev = rasterize(cleaned.xyz, rec.ground)
+    return small_garage, cleaned, rec, bev
+
+
+def test_inverse_map_is_exact(rng):
+    xyz = rng.random((20_000, 3)) * [7.0, 5.0, 2.0]
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+    # every point in exactly one pixel, and it is the pixel its coordinates fall in
+    assert bev.count.sum() == len(xyz)
+    np.testing.assert_array_equal(np.sort(bev.indices), np.arange(len(xyz)))
+    r, c = np.divmod(bev.pixel_of, bev.shape[1])
+    xy = bev.pixel_xy(r, c)
+    assert np.all(np.abs(xy - xyz[:, :2]) <= 0.025 + 1e-9)
+    for p in rng.choice(np.flatnonzero(bev.count.ravel()), 50):
+        members = bev.indices[bev.indptr[p] : bev.indptr[p + 1]]
+        np.testing.assert_array_equal(np.sort(members), np.flatnonzero(bev.pixel_of == p))
+    full = bev.points_of(np.ones(bev.shape, bool))
+    np.testing.assert_array_equal(np.sort(full), np.arange(len(xyz)))
+    # max height per pixel equals a brute-force reduction
+    p = np.flatnonzero(bev.count.ravel())[7]
+    assert bev.height.ravel()[p] == pytest.approx(xyz[bev.pixel_of == p, 2].max(), abs=1e-6)
+
+
+def test_lifting_a_partial_mask_matches_brute_force(rng):
+    xyz = rng.random((5000, 3)) * [3.0, 3.0, 1.0]
+    bev = rasterize(xyz, FLAT, resolution=0.1)
+    mask = rng.random(bev.shape) < 0.3
+    got = np.sort(bev.points_of(mask))
+    want = np.flatnonzero(mask.ravel()[bev.pixel_of])
+    np.testing.assert_array_equal(got, want)
+    assert len(gather_csr(bev.indptr, bev.indices, np.zeros(0, np.int64))) == 0
+
+
+def test_pseudo_colour_matches_the_paper():
+    h = np.array([[0.05, 1.025, 2.0, np.nan]], dtype=np.float32)
+    rgb = pseudo_colour(h, (0.05, 2.0))
+    assert rgb[0, 0].tolist() == [0, 128, 255]  # z̄ = 0 → (0, .5, 1)
+    np.testing.assert_allclose(rgb[0, 1], [127.5, 128, 127.5], atol=0.6)  # z̄ = .5
+    assert rgb[0, 2].tolist() == [255, 128, 0]  # z̄ = 1 → (1, .5, 0)
+    assert rgb[0, 3].tolist() == [0, 0, 0]  # empty
+
+
+def test_rasteriser_levels_a_tilted_ground(rng):
+    n = np.array([0.03, -0.02, 1.0])
+    n /= np.linalg.norm(n)
+    rot = leveling_rotation(n)
+    np.testing.assert_allclose(rot @ n, [0, 0, 1], atol=1e-12)
+    pts = rng.random((2000, 3)) * [4, 4, 0] + [0, 0, 1.0]  # 1 m above a levelled floor
+    world = pts @ rot  # undo the levelling: tilted scene
+    bev = rasterize(world, Plane(normal=tuple(n), d=0.0), band=(0.0, 2.0))
+    assert np.nanmax(np.abs(bev.height - 1.0)) < 1e-9
+
+
+def test_classical_segmenter_on_a_garage(segmented):
+    g, cleaned, rec, bev = segmented
+    masks = get_segmenter(SegmentConfig()).segment(bev)
+    inst = lift_and_filter(cleaned.xyz, bev, masks, rec.ground)
+    accepted = [cleaned.index[i.indices] for i in inst if i.accepted]
+    s = instance_scores(accepted, g.label, domain=cleaned.index)
+    assert s["recall"] >= 0.9 and s["precision"] >= 0.9, s
+    assert s["mean_iou"] > 0.9
+    # the tight pair (0.4 m apart) came out as two instances
+    pairs = {(m[1]) for m in s["matches"]}
+    assert len(pairs) == s["tp"]
+
+
+def test_filter_rejects_pillars_and_clutter_keeps_vans(segmented):
+    from scipy import ndimage as ndi
+
+    g, cleaned, rec, bev = segmented
+    labels, classes = g.label[cleaned.index], g.cls[cleaned.index]
+    cfg = FilterConfig()
+    verdicts = {}
+    for name in ("pillar", "clutter"):  # each object = a connected blob of its pixels
+        mask = np.zeros(bev.shape, bool)
+        mask.ravel()[bev.pixel_of[classes == CLASSES[name]]] = True
+        blobs, n = ndi.label(ndi.binary_dilation(mask, iterations=2))
+        assert n >= 2, name
+        for k in range(1, n + 1):
+            idx = bev.points_of(blobs == k)
+            idx = idx[classes[idx] == CLASSES[name]]
+            verdicts.setdefault(name, []).append(check(instance_stats(cleaned.xyz[idx], rec.ground, cfg), cfg))
+    assert all(v is not None for v in verdicts["pillar"] + verdicts["clutter"]), verdicts
+    vg = make_garage(GarageConfig(seed=8, size=(16.0, 10.0), cars=5, points=400_000,
+                                  body_types=("van",), surface_density=20))
+    vclean, vrec = preprocess(vg.cloud)
+    vlabels = vg.label[vclean.index]
+    for v in vg.vehicles:
+        idx = np.flatnonzero(vlabels == v["id"])
+        stats = instance_stats(vclean.xyz[idx], vrec.ground, cfg)
+        assert check(stats, cfg) is None and stats.height > 1.8, stats
+    # and nothing the segmenter accepts is mostly pillar or clutter
+    for i in lift_and_filter(cleaned.xyz, bev, get_segmenter().segment(bev), rec.ground):
+        cls = np.bincount(classes[i.indices], minlength=8).argmax()
+        assert i.accepted == (cls == CLASSES["vehicle"]) or not i.accepted, i.stats
+
+
+def test_filter_reasons_and_stats(rng):
+    cfg = FilterConfig()
+    # a 0.5 × 0.5 × 2 m pillar: tall, dense, vertical — only its footprint rejects it
+    pillar = np.c_[rng.random((3000, 2)) * 0.5, rng.random(3000) * 1.95 + 0.05]
+    stats = instance_stats(pillar, FLAT, cfg)
+    assert check(stats, cfg) == f"length {stats.length:.2f} m < l_min 1.5 m"
+    cone = np.c_[rng.random((1000, 2)) * 0.36, rng.random(1000) * 0.7]
+    assert check(instance_stats(cone, FLAT, cfg), cfg).startswith("height 0.70 m < h_min")
+    van = np.c_[rng.random((5000, 2)) * [5.2, 2.0], rng.random(5000) * 1.95]
+    stats = instance_stats(van, FLAT, cfg)
+    assert check(stats, cfg) is None and stats.length == pytest.approx(5.2, abs=0.05)
+    assert check(instance_stats(van[:100], FLAT, cfg), cfg) == "points 100 < n_min 300"
+    flat = np.c_[rng.random((3000, 2)) * [4, 2], 1.2 + rng.random(3000) * 0.05]
+    assert "σ_z" in check(instance_stats(flat, FLAT, cfg), cfg)  # a flat slab at 1.2 m
+    low = np.c_[rng.random((3000, 2)) * [4, 2], np.r_[np.full(2500, 0.2), np.full(500, 1.3)]]
+    assert check(instance_stats(low, FLAT, cfg), cfg).startswith("elevated fraction 0.17")
+
+
+def test_instance_scores_against_hand_counts():
+    truth = np.array([0, 0, 0, 0, 1, 1, 1, -1, -1, 2])
+    preds = [np.array([0, 1, 2]), np.array([4, 5, 6, 7]), np.array([7, 8, 9])]  # last: IoU 1/3
+    s = instance_scores(preds, truth, min_truth_points=1)
+    assert s["tp"] == 2 and s["fp"] == 1 and s["fn"] == 1
+    ious = sorted(m[2] for m in s["matches"])
+    assert ious == pytest.approx([0.75, 0.75])
+    assert s["precision"] == pytest.approx(2 / 3) and s["recall"] == pytest.approx(2 / 3)
+    # a domain that excludes a vehicle's points changes what counts
+    s2 = instance_scores(preds, truth, domain=np.arange(9), min_truth_points=1)
+    assert s2["n_truth"] == 2
+
+
+def test_tiles_cover_the_image():
+    for size in (100, 1008, 1500, 3000):
+        starts = tile_origins(size, 1008, 160)
+        covered = np.zeros(size, bool)
+        for s in starts:
+            covered[s : s + 1008] = True
+        assert covered.all() and starts[0] == 0
+        assert all(b - a <= 1008 - 160 for a, b in zip(starts, starts[1:]))
+
+
+def test_masks_split_by_a_tile_edge_merge_and_neighbours_do_not():
+    car = np.zeros((100, 300), bool)
+    car[40:80, 100:200] = True
+    left = car.copy()
+    left[:, 150:] = False  # the part one tile saw
+    other = np.zeros_like(car)
+    other[40:80, 210:290] = True
+    masks = [_crop(m, 0, 0, s) for m, s in ((car, 0.9), (left, 0.8), (other, 0.7))]
+    merged = merge_masks(masks, iou=0.5)
+    assert len(merged) == 2
+    assert sorted(m.area for m in merged) == [other.sum(), car.sum()]
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_sam3_end_to_end_with_a_tiny_random_model(segmented, tmp_path, monkeypatch):
+    from .tiny_sam3 import tiny_sam3
+
+    import torch
+
+    torch.set_num_threads(1)
+    g, cleaned, rec, bev = segmented
+    model, processor = tiny_sam3()
+    model.save_pretrained(tmp_path / "sam3")
+    processor.save_pretrained(tmp_path / "sam3")
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    cfg = load_config(SegmentConfig, {"backend": "sam3", "sam3": {
+        "model": str(tmp_path / "sam3"), "tile": 256, "overlap": 64, "batch_size": 4,
+        "score_threshold": 0.0, "min_area_px": 1}})
+    segmenter = get_segmenter(cfg)  # loads through from_pretrained, the real path
+    assert segmenter.device_and_dtype()[0].type == "cpu"
+    masks = segmenter.segment(bev)
+    assert masks, "a random model at threshold 0 still proposes masks"
+    n_tiles = len(tile_origins(bev.shape[0], 256, 64)) * len(tile_origins(bev.shape[1], 256, 64))
+    assert n_tiles > 1
+    for m in masks:
+        assert m.mask.shape == bev.shape and m.mask.dtype == bool and m.source == "sam3"
+        assert 0.0 <= m.score <= 1.0
+    inst = lift_and_filter(cleaned.xyz, bev, masks, rec.ground)
+    assert sum(len(i.indices) for i in inst) > 0
+
+
+def test_sam3_without_weights_says_how_to_get_them(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    seg = Sam3Segmenter(Sam3SegmenterConfig(model=str(tmp_path / "no-such-model")))
+    with pytest.raises(ModelUnavailableError, match="gated.*huggingface.co/facebook/sam3"):
+        seg.load()
+
+
+def test_bad_segment_configs():
+    with pytest.raises(ConfigError, match="backend"):
+        load_config(SegmentConfig, {"backend": "yolo"})
+    with pytest.raises(ConfigError, match="overlap"):
+        load_config(SegmentConfig, {"sam3": {"tile": 256, "overlap": 300}})
+    with pytest.raises(ConfigError, match="l_max"):
+        load_config(FilterConfig, {"l_min": 7.0})

@@ -1,0 +1,289 @@
+"""Weight-free BEV vehicle segmentation (the default backend).
+
+1. **Elevated mask**: pixels whose highest point is ≥ ``min_height`` above ground.
+2. **Closing** with a disk of ``close_radius`` bridges the gaps between sparse returns
+   (far from the scanner, returns can be 10–20 cm apart) but never a 0.4 m gap between
+   neighbours (closing bridges at most 2r); **hole filling** closes roofs the scanner did
+   not see (a 1.95 m van roof is above a 1.8 m scanner).
+3. **Distance-transform watershed**: markers at the maxima of the Euclidean distance to the
+   background, at least ``peak_min_distance`` apart and ``peak_min_depth`` inside the blob.
+   Two cars touching in the image through stray returns are two ridges, so they split;
+   a single car's long ridge may split too — on purpose.
+4. **Merging**: pieces closer than ``merge_max_gap`` are merged, nearest first, while their
+   union's minimum-area rectangle still fits one vehicle (``merge_max_length`` ×
+   ``merge_max_width``) and they fill at least ``merge_min_fill`` of it. This puts back a
+   car that the watershed or an occlusion shadow (a pillar, a neighbour) cut in two, and
+   never joins two neighbours (side by side they are ≥ 3.9 m wide; nose to nose ≥ 8 m long).
+"""
+
+from __future__ import annotations
+
+import heapq
+
+import cv2
+import numpy as np
+from scipy import ndimage as ndi
+from scipy.spatial import cKDTree
+from skimage.feature import peak_local_max
+from skimage.segmentation import watershed
+
+from ..bev import BEVImage
+from ..config import ClassicalSegmenterConfig
+from . import InstanceMask
+
+
+class ClassicalSegmenter:
+    name = "classical"
+
+    def __init__(self, config: ClassicalSegmenterConfig | None = None):
+        self.config = config or ClassicalSegmenterConfig()
+
+    def segment(self, bev: BEVImage) -> list[InstanceMask]:
+        labels = self.label_image(bev)
+        out = []
+        for lab in range(1, int(labels.max()) + 1):
+            mask = labels == lab
+            if not mask.any():
+                continue
+            out.append(InstanceMask(mask, _fill_score(mask), self.name))
+        return out
+
+    def label_image(self, bev: BEVImage) -> np.ndarray:
+        """(H, W) int32 instance labels (0 = none)."""
+        cfg, res = self.config, bev.resolution
+        height = np.nan_to_num(bev.height, nan=-np.inf)
+        elevated = height >= cfg.min_height
+        elevated &= ~_long_thin(elevated, res, cfg)  # walls, pipes along walls
+        r = int(round(cfg.close_radius / res))
+        closed = elevated.astype(np.uint8)
+        if r > 0:
+            kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+            closed = cv2.morphologyEx(closed, cv2.MORPH_CLOSE, kernel)
+        closed = closed.astype(bool)
+        filled = _hull_fill(closed | _roof_holes(closed, res, cfg), res, cfg)
+        blobs, n = ndi.label(filled, structure=np.ones((3, 3)))
+        if n == 0:
+            return np.zeros(bev.shape, np.int32)
+        areas = np.bincount(blobs.ravel())
+        small = areas * res * res < cfg.min_area
+        small[0] = True
+        blobs[small[blobs]] = 0
+        fg = blobs > 0
+        dist = ndi.distance_transform_edt(fg) * res
+        peaks = peak_local_max(
+            dist, min_distance=max(int(round(cfg.peak_min_distance / res)), 1),
+            threshold_abs=cfg.peak_min_depth, labels=blobs, exclude_border=False,
+        )
+        markers = np.zeros(bev.shape, np.int32)
+        markers[tuple(peaks.T)] = np.arange(1, len(peaks) + 1)
+        # every blob gets at least one marker (thin blobs have no deep peak)
+        has = np.zeros(n + 1, bool)
+        has[blobs[tuple(peaks.T)]] = True
+        missing = np.flatnonzero(~has[1:] & ~small[1:]) + 1
+        if len(missing):
+            pos = ndi.maximum_position(dist, blobs, missing)
+            for k, p in enumerate(pos):
+                markers[p] = len(peaks) + 1 + k
+        pieces = watershed(-dist, markers, mask=fg).astype(np.int32)
+        return _merge(pieces, res, cfg)
+
+
+def _roof_holes(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
+    """Holes of ``mask`` that could be one unseen roof: area ≤ ``max_hole_area`` and a
+    footprint that fits one vehicle (the walls' hole is the whole level; the hole of two
+    neighbours whose facing sides were hidden is two vehicles wide) and is not a long
+    narrow strip (the 0.4 m gap between neighbours, closed at its ends by their wheels)."""
+    holes, n = ndi.label(ndi.binary_fill_holes(mask) & ~mask)
+    out = np.zeros(mask.shape, bool)
+    if n == 0:
+        return out
+    area = np.bincount(holes.ravel()) * res * res
+    for lab, box in enumerate(ndi.find_objects(holes), start=1):
+        if box is None or area[lab] > cfg.max_hole_area:
+            continue
+        sub = holes[box] == lab
+        pts = np.argwhere(sub)[:, ::-1].astype(np.float32)
+        if len(pts) >= 3:
+            (_, _), (w, h), _ = cv2.minAreaRect(pts)
+            length, wide = (max(w, h) + 1) * res, (min(w, h) + 1) * res
+            if length > cfg.merge_max_length or wide > cfg.merge_max_width:
+                continue
+            if wide < cfg.min_roof_width and length > cfg.min_roof_width:
+                continue  # a long narrow hole is the gap between two neighbours
+        out[box] |= sub
+    return out
+
+
+def _hull_fill(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
+    """Blobs that fit one vehicle's footprint become their convex hull: a van whose roof
+    the scanner could not see is an open outline (its far side hidden), not a ring."""
+    labels, n = ndi.label(mask, structure=np.ones((3, 3)))
+    out = mask.copy()
+    for lab, box in enumerate(ndi.find_objects(labels), start=1):
+        if box is None:
+            continue
+        sub = labels[box] == lab
+        pts = np.argwhere(sub)[:, ::-1].astype(np.int32)
+        if len(pts) < 3:
+            continue
+        (_, _), (w, h), _ = cv2.minAreaRect(pts.astype(np.float32))
+        if (max(w, h) + 1) * res > cfg.merge_max_length or (min(w, h) + 1) * res > cfg.merge_max_width:
+            continue
+        hull = np.zeros(sub.shape, np.uint8)
+        cv2.fillConvexPoly(hull, cv2.convexHull(pts), 1)
+        out[box] |= hull.astype(bool)
+    return out
+
+
+def _long_thin(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
+    """Pixels of long thin structures: what an opening of ``open_radius`` removes, where
+    the removed part is longer than any vehicle (walls, pipes and cable runs along them)."""
+    r = int(round(cfg.open_radius / res))
+    if r <= 0 or not mask.any():
+        return np.zeros(mask.shape, bool)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    thin = mask & ~cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, kernel).astype(bool)
+    labels, n = ndi.label(thin, structure=np.ones((3, 3)))
+    out = np.zeros(mask.shape, bool)
+    for lab, box in enumerate(ndi.find_objects(labels), start=1):
+        if box is None:
+            continue
+        sub = labels[box] == lab
+        extent = max(box[0].stop - box[0].start, box[1].stop - box[1].start) * res
+        if extent <= cfg.merge_max_length:
+            continue
+        pts = np.argwhere(sub)[:, ::-1].astype(np.float32)
+        (_, _), (w, h), _ = cv2.minAreaRect(pts)
+        if (max(w, h) + 1) * res > cfg.merge_max_length:
+            out[box] |= sub
+    return out
+
+
+def _fill_score(mask: np.ndarray) -> float:
+    pts = np.argwhere(mask)[:, ::-1].astype(np.float32)
+    if len(pts) < 3:
+        return 0.0
+    (_, _), (w, h), _ = cv2.minAreaRect(pts)
+    return float(min(1.0, mask.sum() / max((w + 1) * (h + 1), 1.0)))
+
+
+class _Piece:
+    __slots__ = ("label", "hull", "area", "alive")
+
+    def __init__(self, label, hull, area):
+        self.label, self.hull, self.area, self.alive = label, hull, area, True
+
+
+def _shared_boundaries(labels: np.ndarray) -> dict[tuple[int, int], int]:
+    """Length (in pixel adjacencies, 8-neighbourhood) of the boundary between touching labels."""
+    keys = []
+    h, w = labels.shape
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        a = labels[: h - dy, max(0, -dx) : w - max(0, dx)]
+        b = labels[dy:, max(0, dx) : w - max(0, -dx) if dx < 0 else w]
+        b = b[:, : a.shape[1]]
+        sel = (a != b) & (a > 0) & (b > 0)
+        lo, hi = np.minimum(a[sel], b[sel]), np.maximum(a[sel], b[sel])
+        keys.append(lo.astype(np.int64) * (int(labels.max()) + 1) + hi)
+    if not keys:
+        return {}
+    k, c = np.unique(np.concatenate(keys), return_counts=True)
+    m = int(labels.max()) + 1
+    return {(int(x // m), int(x % m)): int(n) for x, n in zip(k, c)}
+
+
+def _merge(pieces: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
+    """Merge watershed pieces that still fit one vehicle.
+
+    Touching pieces go first, longest shared boundary first (pieces of one car share a
+    long cut; two cars joined by stray returns share a short bridge); then separate
+    pieces, nearest first, up to ``merge_max_gap``. A merge happens only if the union's
+    minimum-area rectangle fits one vehicle and is filled enough.
+    """
+    flat = pieces.ravel()
+    order = np.argsort(flat, kind="stable")
+    labs, start, count = np.unique(flat[order], return_index=True, return_counts=True)
+    width = pieces.shape[1]
+    items: dict[int, _Piece] = {}
+    for lab, s0, c in zip(labs, start, count):
+        if lab == 0:
+            continue
+        idx = order[s0 : s0 + c]
+        pts = np.stack([idx % width, idx // width], 1).astype(np.float32)
+        hull = cv2.convexHull(pts).reshape(-1, 2) if len(pts) >= 3 else pts
+        items[int(lab)] = _Piece(int(lab), hull, int(c))
+    if len(items) < 2:
+        return pieces
+    max_gap = cfg.merge_max_gap / res
+    reach = cfg.merge_max_length / res + max_gap
+    parent = {lab: lab for lab in items}
+    shared = _shared_boundaries(pieces)
+    neighbours: dict[int, set[int]] = {lab: set() for lab in items}
+    for a, b in shared:
+        neighbours[a].add(b)
+        neighbours[b].add(a)
+
+    def fits(a: _Piece, b: _Piece) -> bool:
+        pts = np.concatenate([a.hull, b.hull]).astype(np.float32)
+        (_, _), (w, h), _ = cv2.minAreaRect(pts)
+        length, wide = (max(w, h) + 1) * res, (min(w, h) + 1) * res
+        fill = (a.area + b.area) / max((w + 1) * (h + 1), 1.0)
+        return (length <= cfg.merge_max_length and wide <= cfg.merge_max_width
+                and fill >= cfg.merge_min_fill)
+
+    def gap(a: _Piece, b: _Piece) -> float:
+        d, _ = cKDTree(a.hull).query(b.hull, k=1)
+        return float(d.min())
+
+    def key(a: int, b: int) -> tuple[int, float]:
+        k = shared.get((min(a, b), max(a, b)), 0)
+        return (0, -float(k)) if k else (1, gap(items[a], items[b]))
+
+    heap: list[tuple[int, float, int, int]] = []
+    for (a, b) in shared:
+        heapq.heappush(heap, (*key(a, b), a, b))
+    labs_list = list(items)
+    tree = cKDTree(np.array([items[lab].hull.mean(axis=0) for lab in labs_list]))
+    for i, j in tree.query_pairs(reach):
+        a, b = labs_list[i], labs_list[j]
+        if (min(a, b), max(a, b)) not in shared:
+            g = gap(items[a], items[b])
+            if g <= max_gap:
+                heapq.heappush(heap, (1, g, a, b))
+    while heap:
+        stage, k, la, lb = heapq.heappop(heap)
+        a, b = items[la], items[lb]
+        if not (a.alive and b.alive) or (stage, k) != key(la, lb) or not fits(a, b):
+            continue
+        a.hull = cv2.convexHull(np.concatenate([a.hull, b.hull]).astype(np.float32)).reshape(-1, 2)
+        a.area += b.area
+        b.alive = False
+        parent[lb] = la
+        for c in neighbours.pop(lb):  # b's boundaries become a's
+            if c == la or not items[c].alive:
+                continue
+            pab = (min(lb, c), max(lb, c))
+            pac = (min(la, c), max(la, c))
+            shared[pac] = shared.get(pac, 0) + shared.pop(pab, 0)
+            neighbours[la].add(c)
+            neighbours[c].discard(lb)
+            neighbours[c].add(la)
+        neighbours[la].discard(lb)
+        centre = a.hull.mean(axis=0)
+        for other in items.values():
+            if other.alive and other.label != la and np.linalg.norm(other.hull.mean(0) - centre) <= reach:
+                st, kk = key(la, other.label)
+                if st == 0 or kk <= max_gap:
+                    heapq.heappush(heap, (st, kk, la, other.label))
+
+    def root(lab: int) -> int:
+        while parent[lab] != lab:
+            lab = parent[lab]
+        return lab
+
+    lut = np.zeros(int(pieces.max()) + 1, np.int32)
+    roots = sorted({root(lab) for lab in items})
+    renumber = {r: k + 1 for k, r in enumerate(roots)}
+    for lab in items:
+        lut[lab] = renumber[root(lab)]
+    return lut[pieces]
