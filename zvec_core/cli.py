@@ -361,6 +361,42 @@ def evaluate(
     console.print(table)
 
 
+@app.command()
+def ablation(
+    instances: int = typer.Option(20, "--instances", "-n", help="Synthetic near-complete vehicles to test."),
+    completer: str = typer.Option("prior", help="Completer to run under each normalisation variant: prior or none."),
+    seed: int = typer.Option(0, help="Random seed of vehicles and cuts."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+) -> None:
+    """The normalisation ablation (paper Table 2): complete cut-away vehicles under four
+    normalisation variants and score them against the full reference.
+
+    Variants: none (scene coordinates), center, orient (centre + heading), full (Z→Y,
+    centre, heading, bbox recentring, unit scale). Distances are divided by each
+    reference's largest extent.
+    """
+    from .ablation import METRICS, ablation_cases, run_ablation
+    from .complete import get_completer
+    from .config import CompleteConfig, load_config
+
+    impl = get_completer(load_config(CompleteConfig, {"backend": completer}))
+    if instances < 1:
+        raise ConfigError("--instances must be ≥ 1")
+    with console.status(f"[bold]completing {instances} vehicles × 4 variants…", spinner="dots"):
+        table = run_ablation(impl, ablation_cases(instances, seed=seed))
+    if as_json:
+        typer.echo(json.dumps(table, indent=1))
+        return
+    t = Table(title=f"Normalisation ablation ({impl.name} completer, {instances} vehicles; mean ± std, ↓)",
+              title_justify="left")
+    t.add_column("variant")
+    for m in METRICS:
+        t.add_column(m, justify="right")
+    for variant, row in table.items():
+        t.add_row(variant, *[f"{row[m][0]:.4f} ± {row[m][1]:.4f}" for m in METRICS])
+    console.print(t)
+
+
 def _first_error(exc: Exception) -> str:
     errors = getattr(exc, "errors", None)
     if callable(errors):

@@ -170,6 +170,28 @@ class FilterConfig(_Stage):
         return self
 
 
+class PriorConfig(_Stage):
+    """The weight-free vehicle-prior completer (ours): symmetry + parametric body."""
+
+    symmetry: bool = Field(True, description="mirror observed points about the estimated symmetry plane")
+    body: bool = Field(True, description="fit a parametric body and sample its unobserved surface")
+    symmetry_max_residual: float = Field(
+        0.03, gt=0, description="canonical units; accept a symmetry plane whose mirrored points lie this close"
+    )
+    coverage_radius: float = Field(
+        0.02, gt=0, description="canonical units; a surface point within this of the observed is observed"
+    )
+    density_k: int = Field(8, ge=2, description="neighbours for the observed spacing (generated density matches it)")
+    max_points: int = Field(20000, ge=100, description="cap on generated points per vehicle")
+    fit_iterations: int = Field(150, ge=1, description="Chamfer fitting steps of the body")
+    seed: int = Field(0, description="random seed (sampling)")
+
+
+class CompleteConfig(_Stage):
+    backend: Literal["prior", "none"] = Field("prior", description="completer backend")
+    prior: PriorConfig = PriorConfig()
+
+
 class PreprocessConfig(_Stage):
     planes: PlaneConfig = PlaneConfig()
     band: BandConfig = BandConfig()

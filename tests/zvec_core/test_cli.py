@@ -29,7 +29,7 @@ def test_help_lists_the_commands():
     assert result.exit_code == 0
     commands = set(typer.main.get_command(app).commands)
     # every command that exists works (tests below); later ones are added when they do
-    assert commands == {"eval", "info", "preprocess", "segment", "synth", "synth-vehicle"}
+    assert commands == {"ablation", "eval", "info", "preprocess", "segment", "synth", "synth-vehicle"}
     for command in commands:
         assert command in result.output
         sub = runner.invoke(app, [command, "--help"])
@@ -160,3 +160,11 @@ def test_segment_then_eval(tmp_path, capsys):
     assert scores["recall"] >= 0.9 and scores["precision"] >= 0.9 and scores["mean_iou"] > 0.9
     code, _, stderr = run_main(["eval", str(tmp_path), "--truth", str(scan)], capsys)
     assert code == 2 and "not a ZVeC run directory" in stderr
+
+
+def test_ablation_command(capsys):
+    code, stdout, _ = run_main(["ablation", "--instances", "2", "--completer", "none", "--json"], capsys)
+    assert code == 0
+    table = json.loads(stdout)
+    assert set(table) == {"none", "center", "orient", "full"}
+    assert set(table["full"]) == {"chamfer_l1", "chamfer_l2", "emd", "sinkhorn"}

@@ -1,0 +1,119 @@
+"""Canonical normalisation: exact inverse, canonical-frame properties, heading accuracy;
+recomposition keeps every measured point and puts completed points in the vehicle."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from zvec_core.ablation import VARIANTS, ablation_cases, run_ablation
+from zvec_core.complete import IdentityCompleter
+from zvec_core.normalize import R_ZY, NormalizeConfig, heading_error_deg, normalize, rot_y
+from zvec_core.recompose import RestoredInstance, recompose
+from zvec_core.synth import VIEWS, make_partial_vehicle
+
+
+def _random_rotation(rng):
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.diag(r))
+    if np.linalg.det(q) < 0:
+        q[:, 0] *= -1
+    return q
+
+
+@pytest.mark.parametrize("frame", ["z_up", "y_up"])
+def test_inverse_is_exact_for_random_poses_and_shapes(rng, frame):
+    for _ in range(100):
+        shape = rng.normal(size=(int(rng.integers(10, 400)), 3)) * rng.uniform(0.1, 5, 3)
+        pts = shape @ _random_rotation(rng).T * rng.uniform(0.01, 100) + rng.uniform(-5e5, 5e5, 3)
+        for cfg in (NormalizeConfig(input_frame=frame), *VARIANTS.values()):
+            canonical, t = normalize(pts, cfg)
+            np.testing.assert_allclose(t.inverse(canonical), pts, rtol=0, atol=1e-9 * max(1, np.abs(pts).max() / 1e5))
+            np.testing.assert_allclose(t.forward(pts), canonical, atol=1e-12 * max(1.0, np.abs(pts).max()))
+
+
+def test_inverse_is_exact_to_a_nanometre_on_a_vehicle(rng):
+    pv = make_partial_vehicle(3, view="side", points=3000)
+    pts = pv.points + [537210.0, 4813650.0, 100.0]  # UTM-sized, as a scan's world coordinates
+    canonical, t = normalize(pts)
+    assert np.abs(t.inverse(canonical) - pts).max() < 1e-9
+
+
+def test_canonical_frame_properties(rng):
+    for seed in range(40):
+        pv = make_partial_vehicle(seed, view=VIEWS[seed % len(VIEWS)], points=3000)
+        canonical, t = normalize(pv.points)
+        ext = np.ptp(canonical, axis=0)
+        assert ext.max() == pytest.approx(1.0)  # unit extent
+        np.testing.assert_allclose((canonical.max(0) + canonical.min(0)) / 2, 0, atol=1e-12)  # bbox-centred
+        assert ext[0] >= ext[2]  # l_x ≥ l_z
+        # Y-up: canonical y is the input's height, scaled
+        z = pv.points[:, 2]
+        np.testing.assert_allclose(canonical[:, 1], (z - (z.max() + z.min()) / 2) / t.scale, atol=1e-9)
+        assert np.linalg.det(np.asarray(t.rotation)) == pytest.approx(1.0)
+
+
+def test_axis_change_and_paper_rotation():
+    assert np.linalg.det(R_ZY) == 1 and R_ZY @ np.array([0, 0, 1.0]) @ [0, 1, 0] == 1
+    theta = 0.3
+    v = np.array([np.cos(theta), 0, np.sin(theta)])
+    np.testing.assert_allclose(rot_y(-theta) @ v, [1, 0, 0], atol=1e-15)  # R_y(−θ) takes the heading to +X
+
+
+def test_heading_error_on_partial_vehicles():
+    errors, paper_pca = [], []
+    for seed in range(120):
+        pv = make_partial_vehicle(seed, view=VIEWS[seed % len(VIEWS)], points=4000)
+        true = np.array([np.cos(pv.yaw), np.sin(pv.yaw)])
+        errors.append(heading_error_deg(normalize(pv.points)[1], true))
+        paper_pca.append(heading_error_deg(normalize(pv.points, NormalizeConfig(refine_heading=False))[1], true))
+    assert np.median(errors) <= 2.0 and np.percentile(errors, 95) <= 5.0, (np.median(errors), np.percentile(errors, 95))
+    assert np.percentile(errors, 95) < np.percentile(paper_pca, 95)  # the refinement earns its place
+
+
+def test_recompose_keeps_measured_points_and_places_completed_in_the_box(small_garage):
+    from zvec_core.preprocess import preprocess
+
+    g = small_garage
+    scan = g.cloud
+    cleaned, _ = preprocess(scan)
+    restored, used = [], set()
+    for v in g.vehicles[:4]:
+        measured = cleaned.index[g.label[cleaned.index] == v["id"]]
+        canonical, t = normalize(scan.xyz[measured])
+        # the completer's output: the true complete surface, in the canonical frame
+        generated = t.forward(g.surfaces[v["id"]][::7])
+        restored.append(RestoredInstance(v["id"], measured, t.inverse(generated)))
+        used.update(measured.tolist())
+    background = np.setdiff1d(cleaned.index, np.fromiter(used, np.int64))
+    scene = recompose(scan, background, restored)
+    measured_rows = scene.index[scene.attributes["completed"] == 0]
+    np.testing.assert_array_equal(np.sort(measured_rows), np.sort(cleaned.index))  # each once
+    keep = scene.attributes["completed"] == 0
+    for name, values in scan.attributes.items():
+        np.testing.assert_array_equal(scene.attributes[name][keep], values[scene.index[keep]])
+    np.testing.assert_array_equal(scene.xyz[keep], scan.xyz[scene.index[keep]])
+    for inst in restored:
+        v = g.vehicles[inst.id]
+        gen = scene.xyz[(scene.attributes["instance_id"] == inst.id) & ~keep]
+        local = (gen - np.asarray(v["translation"])) @ np.asarray(v["rotation"])
+        assert np.all(np.abs(local[:, 0]) <= v["length"] / 2 + 1e-6)
+        assert np.all(np.abs(local[:, 1]) <= v["width"] / 2 + 0.03)  # wheels stand out 2 cm
+        assert np.all((local[:, 2] >= -1e-6) & (local[:, 2] <= v["height"] + 1e-6))
+    gen_rows = ~keep
+    assert np.all(scene.index[gen_rows] == -1)
+    assert np.isfinite(scene.attributes["gps_time"]).all()
+    assert set(np.unique(scene.attributes["instance_id"])) == {-1} | {r.id for r in restored}
+
+
+def test_ablation_mechanics_with_identity():
+    cases = ablation_cases(3, seed=1, points=1500)
+    for partial, ref in cases:
+        assert 0.4 < len(partial) / len(ref) < 0.8
+    table = run_ablation(IdentityCompleter(), cases)
+    assert set(table) == set(VARIANTS)
+    # the identity completer is frame-independent: every variant gives the same numbers
+    for m in ("chamfer_l1", "emd"):
+        vals = [table[v][m][0] for v in VARIANTS]
+        assert max(vals) - min(vals) < 1e-9
+        assert vals[0] > 0

@@ -1,0 +1,61 @@
+"""Completion behind one interface: canonical partial in, canonical completed out.
+
+The observed points are kept unchanged (GenPC keeps G_partial fixed; so do we): a
+completer returns them first, followed by the points it generated, with a per-point
+``generated`` flag. Backends, chosen by ``CompleteConfig.backend``:
+
+``prior`` (default; CPU, no weights) — vehicle shape priors: bilateral symmetry and a
+    fitted parametric body, adding points only where the surface was not observed.
+``none`` — identity (no points added); shows the pipeline and the tables' mechanics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from ..config import CompleteConfig
+
+
+@dataclass
+class Completion:
+    points: np.ndarray  # (M, 3) canonical; the first N rows are the partial, unchanged
+    generated: np.ndarray  # (M,) bool
+    info: dict
+
+    @property
+    def n_generated(self) -> int:
+        return int(self.generated.sum())
+
+
+class Completer(Protocol):
+    name: str
+
+    def complete(self, partial: np.ndarray) -> Completion:
+        ...
+
+
+class IdentityCompleter:
+    """Adds nothing: the completion is the partial."""
+
+    name = "none"
+
+    def complete(self, partial: np.ndarray) -> Completion:
+        partial = np.asarray(partial, dtype=np.float64)
+        return Completion(partial.copy(), np.zeros(len(partial), bool), {})
+
+
+def get_completer(config: CompleteConfig | None = None) -> Completer:
+    config = config or CompleteConfig()
+    if config.backend == "none":
+        return IdentityCompleter()
+    if config.backend == "prior":
+        from ._prior import PriorCompleter
+
+        return PriorCompleter(config.prior)
+    raise ValueError(f"unknown completer backend {config.backend!r}")
+
+
+__all__ = ["Completer", "Completion", "IdentityCompleter", "get_completer"]

@@ -1,0 +1,183 @@
+"""Stage 4 — canonical instance normalisation and its exact inverse.
+
+Paper §Canonical Instance Normalization, step by step (each can be switched off for the
+ablation, paper Table 2):
+
+1. Z-up → Y-up: ``p ↦ R_zy p`` with R_zy = [[1,0,0],[0,0,1],[0,-1,0]] (skipped for Y-up input).
+2. Centroid centring: ``p ↦ p − c``.
+3. Heading: PCA of the ground-plane coordinates (x, z); the dominant axis is turned by 90°
+   when the points' extent along it is shorter than across it (the paper's check against
+   the longer bounding-box side), its sign fixed to +X, and ``p ↦ R_y(−θ) p`` with
+   θ = atan2(v_z, v_x) and the paper's R_y. Optionally (``refine_heading``, ours, on by
+   default) the PCA axis is snapped to the nearer side of the points' minimum-area
+   rectangle before the 90° and sign rules: PCA of a partial view (an L of side and front,
+   a front with part of the roof) is biased by degrees to tens of degrees; the rectangle
+   aligns with the vehicle's faces (over 150 synthetic partials: median 0.07° vs 0.98°,
+   95th percentile 0.52° vs 18°; tests/zvec_core/test_normalize.py).
+4. If l_x < l_z, a further quarter turn about Y (paper: l_x ≥ l_z).
+5. Bounding-box recentring: ``p ↦ p − o``, o the AABB centre.
+6. Scaling by the largest extent: ``p ↦ p / s``.
+
+The whole forward map is ``p_c = (R (A p − c) − o) / s`` with A the axis change and R
+the product of the heading rotations, so the inverse is ``p = Aᵀ (Rᵀ (s p_c + o) + c)``.
+(The paper's recomposition formula applies R_y(θ)ᵀ = R_y(−θ) to undo R_y(−θ), which is
+the forward rotation again, not its inverse; we use the exact inverse of what we apply.)
+Every parameter is stored in :class:`CanonicalTransform` (JSON in the manifest).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+R_ZY = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+def rot_y(theta: float) -> np.ndarray:
+    """The paper's R_y(θ) = [[cos, 0, −sin], [0, 1, 0], [sin, 0, cos]]."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+
+
+class NormalizeConfig(BaseModel):
+    """Which steps of the canonical chain to apply (all on: the paper's full chain)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    input_frame: Literal["z_up", "y_up"] = Field("z_up", description="up axis of the input clouds")
+    axis_change: bool = Field(True, description="Z-up → Y-up (paper R_{z→y})")
+    center: bool = Field(True, description="centroid centring")
+    orient: bool = Field(True, description="PCA heading, 90° check, +X sign, l_x ≥ l_z")
+    refine_heading: bool = Field(True, description="snap the PCA heading to the minimum-area rectangle (ours)")
+    recenter: bool = Field(True, description="bounding-box recentring")
+    scale: bool = Field(True, description="divide by the largest bounding-box extent")
+
+
+class CanonicalTransform(BaseModel):
+    """Everything :func:`normalize` did: ``p_c = (R (A p − c) − o) / s``."""
+
+    model_config = ConfigDict(frozen=True)
+
+    axis: list[list[float]]  # A (3×3)
+    centroid: list[float]  # c
+    theta: float  # heading angle of the paper's R_y(−θ), rad (0 when not oriented)
+    quarter_turn: bool  # the extra π/2 about Y for l_x ≥ l_z
+    rotation: list[list[float]]  # R (3×3), all heading rotations together
+    offset: list[float]  # o
+    scale: float  # s
+
+    def forward(self, points: np.ndarray) -> np.ndarray:
+        a, r = np.asarray(self.axis), np.asarray(self.rotation)
+        return (((points @ a.T) - self.centroid) @ r.T - self.offset) / self.scale
+
+    def inverse(self, points: np.ndarray) -> np.ndarray:
+        """Exact inverse of :meth:`forward`: canonical → input frame."""
+        a, r = np.asarray(self.axis), np.asarray(self.rotation)
+        return ((points * self.scale + self.offset) @ r + self.centroid) @ a
+
+    def long_axis_input(self) -> np.ndarray:
+        """Unit vector of the canonical +X axis expressed in the input frame."""
+        a, r = np.asarray(self.axis), np.asarray(self.rotation)
+        return (np.array([1.0, 0.0, 0.0]) @ r) @ a
+
+
+def _heading_pca(q: np.ndarray) -> np.ndarray:
+    cov = np.cov(q.T, bias=True)
+    w, v = np.linalg.eigh(cov)
+    d = v[:, np.argmax(w)]
+    # 90° ambiguity: the heading must be the longer side of the box it spans
+    perp = np.array([-d[1], d[0]])
+    if np.ptp(q @ d) < np.ptp(q @ perp):
+        d = perp
+    if d[0] < 0:  # sign: positive X
+        d = -d
+    return d
+
+
+def _refine_with_rectangle(q: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Snap heading ``d`` to the nearer axis of the points' minimum-area rectangle, then
+    apply the paper's 90° rule (the heading is the longer side) and the +X sign."""
+    import cv2
+
+    (_, _), (_, _), angle = cv2.minAreaRect(q.astype(np.float32))
+    a = math.radians(angle)
+    axes = [np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])]
+    snapped = max(axes, key=lambda e: abs(e @ d))
+    other = axes[1] if snapped is axes[0] else axes[0]
+    if np.ptp(q @ snapped) < np.ptp(q @ other):
+        snapped = other
+    return -snapped if snapped[0] < 0 else snapped
+
+
+def normalize(points: np.ndarray, config: NormalizeConfig | None = None,
+              ) -> tuple[np.ndarray, CanonicalTransform]:
+    """Map an instance into the canonical frame.
+
+    Parameters
+    ----------
+    points : (N, 3) ndarray of float64
+        The instance in its input frame (Z-up unless ``config.input_frame == "y_up"``).
+    config : NormalizeConfig
+
+    Returns
+    -------
+    canonical : (N, 3) ndarray of float64
+        With the full chain: Y-up, bounding-box centred, unit largest extent, l_x ≥ l_z.
+    transform : CanonicalTransform
+    """
+    cfg = config or NormalizeConfig()
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 3:
+        raise ValueError(f"points must be (N ≥ 3, 3), got {pts.shape}")
+    axis = R_ZY if (cfg.axis_change and cfg.input_frame == "z_up") else np.eye(3)
+    p = pts @ axis.T
+    up = 1 if (cfg.axis_change or cfg.input_frame == "y_up") else 2
+    ground = [i for i in range(3) if i != up]  # (x, z) in Y-up, (x, y) in Z-up
+    c = p.mean(axis=0) if cfg.center else np.zeros(3)
+    p = p - c
+    theta, quarter, rotation = 0.0, False, np.eye(3)
+    if cfg.orient:
+        q = p[:, ground]
+        d = _heading_pca(q)
+        if cfg.refine_heading:
+            d = _refine_with_rectangle(q, d)
+        theta = math.atan2(d[1], d[0])
+        rotation = _heading_rotation(theta, up)
+        p_rot = p @ rotation.T
+        lx, lz = np.ptp(p_rot[:, ground[0]]), np.ptp(p_rot[:, ground[1]])
+        if lx < lz:
+            quarter = True
+            rotation = _heading_rotation(math.pi / 2, up) @ rotation
+    p = p @ rotation.T
+    o = (p.max(axis=0) + p.min(axis=0)) / 2 if cfg.recenter else np.zeros(3)
+    p = p - o
+    s = float(np.ptp(p, axis=0).max()) if cfg.scale else 1.0
+    if s <= 0:
+        raise ValueError("points have zero extent")
+    p = p / s
+    t = CanonicalTransform(axis=axis.tolist(), centroid=c.tolist(), theta=theta,
+                           quarter_turn=quarter, rotation=rotation.tolist(), offset=o.tolist(),
+                           scale=s)
+    return p, t
+
+
+def _heading_rotation(theta: float, up: int) -> np.ndarray:
+    """Rotation taking heading angle θ (in the ground plane) to +X about the up axis:
+    the paper's R_y(−θ) in the Y-up frame; the matching rotation about Z otherwise."""
+    if up == 1:
+        return rot_y(-theta)
+    c, s = math.cos(-theta), math.sin(-theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def heading_error_deg(transform: CanonicalTransform, true_heading_xy: np.ndarray) -> float:
+    """Angle (°, modulo 180) between the canonical +X axis, taken back to the Z-up input
+    frame, and a true heading vector (x, y) of the vehicle."""
+    x = transform.long_axis_input()
+    est = math.atan2(x[1], x[0])
+    true = math.atan2(true_heading_xy[1], true_heading_xy[0])
+    d = (est - true) % math.pi
+    return math.degrees(min(d, math.pi - d))
