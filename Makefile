@@ -29,11 +29,9 @@ $(STAMP): pyproject.toml constraints.txt | sysdeps
 test: setup
 	$(BIN)/python -m pytest
 
-# Until `zvec run` exists, the demo synthesises the sample garage and describes it.
+# Synthesises the sample garage, runs the scan flow on it, scores it; open demo_out/run/report.html.
 demo: setup
-	mkdir -p $(DEMO)
-	$(BIN)/zvec synth $(DEMO)/garage.laz --seed 0
-	$(BIN)/zvec info $(DEMO)/garage.laz
+	$(BIN)/zvec demo --out $(DEMO)
 
 clean:
 	rm -rf $(DEMO) .pytest_cache

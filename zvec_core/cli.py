@@ -7,6 +7,7 @@ problem, no traceback.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -395,6 +396,77 @@ def ablation(
     for variant, row in table.items():
         t.add_row(variant, *[f"{row[m][0]:.4f} ± {row[m][1]:.4f}" for m in METRICS])
     console.print(t)
+
+
+def _run_config(config: Optional[Path], segmenter: Optional[str], completer: Optional[str]) -> dict:
+    from .config import RunConfig, load_config, read_config_file
+
+    data = read_config_file(config) if config else {}
+    if segmenter:
+        data.setdefault("segment", {})["backend"] = segmenter
+    if completer:
+        data.setdefault("complete", {})["backend"] = completer
+    return load_config(RunConfig, data).model_dump()
+
+
+@app.command()
+def run(
+    scan: Path = typer.Argument(..., help="Scan to process (.las .laz .ply .pcd .parquet)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run directory to write (manifest.json, scene_completed.*, instances/, report.html)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML/JSON run settings ([preprocess], [segment], [filter], [normalize], [complete], fanout)."),
+    segmenter: Optional[str] = typer.Option(None, help="classical (default) or sam3."),
+    completer: Optional[str] = typer.Option(None, help="prior (default) or none."),
+    store: Optional[str] = typer.Option(None, help="Artifact store: folder or fsspec URL (default $ZVEC_STORE or ~/.cache/zvec/store)."),
+) -> None:
+    """Run the whole pipeline on one scan as the Prefect 'scan' flow.
+
+    Uses the Prefect server in PREFECT_API_URL if set, else a temporary local one. Every
+    stage is cached by content hash in the store: a rerun skips what is done, and after a
+    failure redoes only the failed vehicles. Exit code 1 if some vehicles failed (listed).
+    """
+    from .io import format_of, read_cloud
+
+    format_of(scan)
+    conf = _run_config(config, segmenter, completer)
+    read_cloud(scan)  # bad input fails here with one line, before any server starts
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    from flows.scan import VehiclesFailed, scan_flow
+
+    t0 = time.perf_counter()
+    try:
+        with console.status(f"[bold]running the scan flow on {scan}…", spinner="dots"):
+            manifest = scan_flow(str(scan), str(out), conf, store)
+    except VehiclesFailed as exc:
+        _print_run(exc.manifest, out, time.perf_counter() - t0)
+        err_console.print(f"zvec: {exc}", markup=False)
+        raise typer.Exit(1)
+    _print_run(manifest, out, time.perf_counter() - t0)
+
+
+def _print_run(manifest: dict, out: Path, seconds: float) -> None:
+    s = manifest["summary"]
+    console.print(f"[green]{s['completed']} vehicles completed[/], {s['failed']} failed, "
+                  f"{s['rejected']} candidates rejected; {s['generated_points']:,} points generated; "
+                  f"{s['cache_hits']} vehicles from cache; {seconds:.1f} s")
+    console.print(f"report: {out / 'report.html'}   scene: {out / manifest['files']['scene']}")
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="Folder for the sample scan and its run."),
+    seed: int = typer.Option(0, help="Seed of the sample garage."),
+) -> None:
+    """Synthesise the sample garage (36 m × 30 m, 30 vehicles), run it, print the report path."""
+    from .synth import GarageConfig, make_garage, save_scan
+
+    out.mkdir(parents=True, exist_ok=True)
+    scan_path = out / "garage.laz"
+    if not scan_path.is_file():
+        with console.status("[bold]synthesising the sample garage…", spinner="dots"):
+            save_scan(make_garage(GarageConfig(seed=seed)), scan_path)
+    console.print(f"sample scan: {scan_path} (ground truth: {scan_path.with_suffix('')}.truth.json)")
+    run(scan_path, out / "run", None, None, None, str(out / "store"))
+    evaluate(out / "run", scan_path, 0.5, False)  # the sample has ground truth: score it
 
 
 def _first_error(exc: Exception) -> str:

@@ -170,6 +170,18 @@ class FilterConfig(_Stage):
         return self
 
 
+class NormalizeConfig(_Stage):
+    """Which steps of the canonical chain to apply (all on: the paper's full chain)."""
+
+    input_frame: Literal["z_up", "y_up"] = Field("z_up", description="up axis of the input clouds")
+    axis_change: bool = Field(True, description="Z-up → Y-up (paper R_{z→y})")
+    center: bool = Field(True, description="centroid centring")
+    orient: bool = Field(True, description="PCA heading, 90° check, +X sign, l_x ≥ l_z")
+    refine_heading: bool = Field(True, description="snap the PCA heading to the minimum-area rectangle (ours)")
+    recenter: bool = Field(True, description="bounding-box recentring")
+    scale: bool = Field(True, description="divide by the largest bounding-box extent")
+
+
 class PriorConfig(_Stage):
     """The weight-free vehicle-prior completer (ours): symmetry + parametric body."""
 
@@ -231,3 +243,18 @@ def stage_config(model: type[BaseModel], path: str | os.PathLike | None, section
         return model()
     data = read_config_file(path)
     return load_config(model, data.get(section, data))
+
+
+class RunConfig(_Stage):
+    """The whole run: every stage's settings (hashed into cache keys, written to the manifest)."""
+
+    preprocess: PreprocessConfig = PreprocessConfig()
+    segment: SegmentConfig = SegmentConfig()
+    filter: FilterConfig = FilterConfig()
+    normalize: NormalizeConfig = NormalizeConfig()
+    complete: CompleteConfig = CompleteConfig()
+    fanout: Literal["in-process", "gpu-pool"] = Field(
+        "in-process", description="per-vehicle completion: threads here, or runs of the complete-instance deployment"
+    )
+    deployment: str = Field("complete-instance/zvec-complete-instance", description="gpu-pool deployment name")
+

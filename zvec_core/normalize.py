@@ -28,10 +28,10 @@ Every parameter is stored in :class:`CanonicalTransform` (JSON in the manifest).
 from __future__ import annotations
 
 import math
-from typing import Literal
-
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict
+
+from .config import NormalizeConfig
 
 R_ZY = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
@@ -40,20 +40,6 @@ def rot_y(theta: float) -> np.ndarray:
     """The paper's R_y(θ) = [[cos, 0, −sin], [0, 1, 0], [sin, 0, cos]]."""
     c, s = math.cos(theta), math.sin(theta)
     return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
-
-
-class NormalizeConfig(BaseModel):
-    """Which steps of the canonical chain to apply (all on: the paper's full chain)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    input_frame: Literal["z_up", "y_up"] = Field("z_up", description="up axis of the input clouds")
-    axis_change: bool = Field(True, description="Z-up → Y-up (paper R_{z→y})")
-    center: bool = Field(True, description="centroid centring")
-    orient: bool = Field(True, description="PCA heading, 90° check, +X sign, l_x ≥ l_z")
-    refine_heading: bool = Field(True, description="snap the PCA heading to the minimum-area rectangle (ours)")
-    recenter: bool = Field(True, description="bounding-box recentring")
-    scale: bool = Field(True, description="divide by the largest bounding-box extent")
 
 
 class CanonicalTransform(BaseModel):

@@ -446,3 +446,12 @@ def preprocess(cloud: PointCloud, config: PreprocessConfig | None = None,
                               tilt_deg=info["tilt_deg"], counts=counts,
                               seconds={k: round(v, 4) for k, v in seconds.items()})
     return cleaned, record
+
+
+def outlier_rows(cloud: PointCloud, cleaned: PointCloud, record: PreprocessRecord,
+                 band: BandConfig | None = None) -> np.ndarray:
+    """Rows of ``cloud`` that were in the height band but removed as noise."""
+    in_band = height_band(cloud.xyz, record.ground, band or BandConfig())
+    kept = np.zeros(len(cloud), dtype=bool)
+    kept[np.searchsorted(cloud.index, cleaned.index)] = True
+    return np.flatnonzero(in_band & ~kept)

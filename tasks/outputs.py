@@ -1,0 +1,115 @@
+"""The run directory (DESIGN.md output contract), written from the store's artifacts."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+from prefect import task
+
+from zvec_core.cloud import PointCloud
+from zvec_core.io import FORMATS, format_of, write_cloud
+from zvec_core.metrics import chamfer, kl_occupancy, no_reference_metrics
+from zvec_core.preprocess import PreprocessRecord
+from zvec_core.recompose import RestoredInstance, recompose
+from zvec_core.report import write_report
+from zvec_core.rundir import write_json
+from zvec_core.store import ArtifactStore
+
+from .stages import restore
+
+SCHEMA = "zvec.run/1"
+
+
+def _scene_ext(input_format: str) -> str:
+    return {"las": "las", "laz": "laz"}.get(input_format, "ply")
+
+
+@task(name="write-run-directory")
+def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key: str,
+                  vehicles: list[dict], config: dict, input_doc: dict, stage_seconds: dict) -> dict:
+    """Recompose the scene and write OUT/ (scene, instances, figures, manifest, report).
+
+    ``vehicles``: one dict per accepted instance with ``id``, ``canon_key``, ``done_key``
+    (None if its completion failed), ``error``, ``cache``.
+    """
+    store = ArtifactStore(store_url)
+    out_p = Path(out)
+    (out_p / "figures").mkdir(parents=True, exist_ok=True)
+    scan = store.get_cloud(scan_key)
+    record = PreprocessRecord.model_validate_json(store.get_bytes(pre_key, "record.json"))
+    cleaned_rows = store.get_cloud(pre_key).index
+    outliers = store.get_array(pre_key, "outliers.npy")
+    seg = store.get_json(seg_key, "instances.json")["instances"]
+    for name in ("bev.png", "bev_instances.png"):
+        (out_p / "figures" / name).write_bytes(store.get_bytes(seg_key, name))
+    by_id = {v["id"]: v for v in vehicles}
+    restored, docs, used = [], [], np.zeros(len(scan), bool)
+    for inst in seg:
+        doc = {"id": inst["id"], "status": inst["status"], "reason": inst["reason"],
+               "n_points": inst["stats"]["n_points"], "score": inst["score"], "stats": inst["stats"],
+               "files": {}, "transform": None, "metrics": {}, "cache": None}
+        v = by_id.get(inst["id"])
+        if inst["status"] == "rejected" or v is None:
+            docs.append(doc)
+            continue
+        base = Path("instances") / str(inst["id"])
+        (out_p / base).mkdir(parents=True, exist_ok=True)
+        canon = store.get_cloud(v["canon_key"])
+        rows = store.get_array(v["canon_key"], "rows.npy")
+        partial = scan.subset(rows)
+        partial.attributes["point_index"] = partial.index.copy()
+        write_cloud(out_p / base / "partial.ply", partial)
+        write_cloud(out_p / base / "canonical_partial.ply", PointCloud(canon.xyz))
+        doc["files"] = {"partial": (base / "partial.ply").as_posix(),
+                        "canonical_partial": (base / "canonical_partial.ply").as_posix()}
+        if v.get("done_key") is None:
+            doc.update(status="failed", reason=v.get("error") or "completion failed", cache="miss")
+            docs.append(doc)
+            continue
+        rows, generated, transform, done = restore(store, v["canon_key"], v["done_key"])
+        used[rows] = True
+        restored.append(RestoredInstance(inst["id"], rows, generated))
+        gen_attrs = {"completed": done.attributes["generated"]}
+        write_cloud(out_p / base / "canonical_completed.ply", PointCloud(done.xyz, attributes=gen_attrs))
+        completed = PointCloud(np.concatenate([scan.xyz[rows], generated]), origin=scan.origin,
+                               attributes={"completed": np.r_[np.zeros(len(rows), np.uint8),
+                                                              np.ones(len(generated), np.uint8)]})
+        write_cloud(out_p / base / "completed.ply", completed)
+        doc["files"].update(completed=(base / "completed.ply").as_posix(),
+                            canonical_completed=(base / "canonical_completed.ply").as_posix())
+        l1, l2 = chamfer(done.xyz, canon.xyz)
+        doc.update(status="completed", reason=None, transform=json.loads(transform.model_dump_json()),
+                   cache=v.get("cache", "miss"),
+                   metrics={"n_generated": int(done.attributes["generated"].sum()),
+                            "kl_vs_partial": kl_occupancy(canon.xyz, done.xyz),
+                            "chamfer_l1_vs_partial": l1, "chamfer_l2_vs_partial": l2,
+                            **no_reference_metrics(done.xyz), "seconds": v.get("seconds")})
+        docs.append(doc)
+    removed = np.zeros(len(scan), bool)
+    removed[outliers] = True
+    # background: every point not removed as noise and not in a completed vehicle
+    background = np.flatnonzero(~removed & ~used)
+    scene = recompose(scan, background, restored)
+    ext = _scene_ext(input_doc["format"])
+    for old in out_p.glob("scene_completed.*"):
+        if old.suffix.lstrip(".") != ext:
+            old.unlink()
+    write_cloud(out_p / f"scene_completed.{ext}", scene)
+    counts = {s: sum(d["status"] == s for d in docs) for s in ("completed", "failed", "rejected")}
+    summary = {**counts, "instances": len(docs), "scene_points": len(scene),
+               "generated_points": int(scene.attributes["completed"].sum()),
+               "background_points": len(background), "outliers_removed": len(outliers),
+               "cache_hits": sum(d["cache"] == "hit" for d in docs),
+               "cleaned_points": len(cleaned_rows)}
+    manifest = {"schema": SCHEMA, "input": input_doc, "config": config,
+                "stages": {**stage_seconds, "preprocess": {**stage_seconds.get("preprocess", {}),
+                                                           **json.loads(record.model_dump_json())}},
+                "instances": docs, "summary": summary,
+                "files": {"scene": f"scene_completed.{ext}", "report": "report.html",
+                          "figures": ["figures/bev.png", "figures/bev_instances.png"]}}
+    write_json(out_p / "manifest.json", manifest)
+    write_report(out_p, manifest)
+    return manifest

@@ -1,0 +1,183 @@
+"""Thin Prefect tasks, one per stage: load inputs from the store, call one zvec_core
+function, save the outputs under the artifact key, return the key.
+
+Every task takes its output ``key`` as a parameter (the flow computes it from input keys,
+stage name, stage config and the stage's code version, :func:`stage_key`) and Prefect's
+cache is keyed on exactly that (``cache_key_fn``; Prefect's default policy includes the
+run id and would never hit across runs — NOTES.md). Prefect does not check that what a
+cached task wrote still exists, so the flow asks the store first and refreshes the cache
+of any task whose artifact is missing or fails its checksum (:func:`fresh`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from pathlib import Path
+
+import numpy as np
+from prefect import task
+
+from zvec_core import complete as complete_mod
+from zvec_core import instances as instances_mod
+from zvec_core import normalize as normalize_mod
+from zvec_core import preprocess as preprocess_mod
+from zvec_core import recompose as recompose_mod
+from zvec_core.store import ArtifactStore, array_bytes, artifact_key, json_bytes
+
+_VERSIONS: dict[str, str] = {}
+
+
+def code_version(*modules) -> str:
+    """Hash of the source files of the modules a stage runs (changes invalidate caches)."""
+    names = tuple(m.__name__ for m in modules)
+    if names not in _VERSIONS:
+        h = hashlib.sha256()
+        for m in modules:
+            h.update(Path(m.__file__).read_bytes())
+        _VERSIONS[names] = h.hexdigest()[:16]
+    return _VERSIONS[names]
+
+
+STAGE_MODULES = {
+    "preprocess": (preprocess_mod,),
+    "segment": (instances_mod,),
+    "normalize": (normalize_mod,),
+    "complete": (complete_mod,),
+}
+
+
+def stage_key(stage: str, config: dict | None, *inputs: str) -> str:
+    mods = STAGE_MODULES.get(stage, ())
+    if stage == "segment":
+        from zvec_core import bev
+        from zvec_core.segment import _classical, _sam3
+
+        mods = (instances_mod, bev, _classical, _sam3)
+    if stage == "complete":
+        from zvec_core.complete import _prior
+
+        mods = (complete_mod, _prior)
+    return artifact_key(stage, code_version(*mods) if mods else "1", config, *inputs)
+
+
+def _key(context, parameters):
+    return parameters["key"]
+
+
+def fresh(task_fn, store: ArtifactStore, key: str):
+    """``task_fn`` with its Prefect cache refreshed unless the store holds a valid artifact."""
+    return task_fn.with_options(refresh_cache=not store.verify(key))
+
+
+@task(name="load-scan", cache_key_fn=_key, retries=2, retry_delay_seconds=2)
+def load_scan(store_url: str, key: str, path: str) -> str:
+    """The scan as Parquet in the store (key = hash of the file's bytes)."""
+    from zvec_core.io import format_of, read_cloud
+
+    store = ArtifactStore(store_url)
+    t0 = time.perf_counter()
+    cloud = read_cloud(path)
+    store.put_cloud(key, cloud, meta={"path": str(path), "points": len(cloud),
+                                      "format": format_of(path), "seconds": time.perf_counter() - t0})
+    return key
+
+
+@task(name="preprocess", cache_key_fn=_key)
+def preprocess_scan(store_url: str, key: str, scan_key: str, config: dict) -> str:
+    from zvec_core.config import PreprocessConfig
+
+    store = ArtifactStore(store_url)
+    cfg = PreprocessConfig.model_validate(config)
+    scan = store.get_cloud(scan_key)
+    cleaned, record = preprocess_mod.preprocess(scan, cfg)
+    outliers = preprocess_mod.outlier_rows(scan, cleaned, record, cfg.band)
+    store.put_cloud(key, cleaned, extra={"record.json": record.model_dump_json().encode(),
+                                         "outliers.npy": array_bytes(outliers)},
+                    meta={"seconds": record.seconds["total"], "points": len(cleaned)})
+    return key
+
+
+@task(name="segment", cache_key_fn=_key, retries=1)
+def segment_scan(store_url: str, key: str, pre_key: str, config: dict, filter_config: dict) -> str:
+    """BEV + segmenter + Eq. 2 filter; instances with their scan rows, pictures."""
+    import io
+
+    import cv2
+
+    from zvec_core.bev import rasterize
+    from zvec_core.config import FilterConfig, SegmentConfig
+    from zvec_core.figures import bev_picture, instances_picture
+    from zvec_core.preprocess import PreprocessRecord
+    from zvec_core.segment import get_segmenter
+
+    store = ArtifactStore(store_url)
+    s_cfg, f_cfg = SegmentConfig.model_validate(config), FilterConfig.model_validate(filter_config)
+    cleaned = store.get_cloud(pre_key)
+    rec = PreprocessRecord.model_validate_json(store.get_bytes(pre_key, "record.json"))
+    t0 = time.perf_counter()
+    bev = rasterize(cleaned.xyz, rec.ground, resolution=s_cfg.resolution)
+    masks = get_segmenter(s_cfg).segment(bev)
+    found = instances_mod.lift_and_filter(cleaned.xyz, bev, masks, rec.ground, f_cfg)
+    seconds = time.perf_counter() - t0
+    docs = [{"id": i.id, "status": "accepted" if i.accepted else "rejected", "reason": i.reason,
+             "score": i.score, "stats": i.stats.model_dump()} for i in found]
+    rows = {f"i{i.id}": cleaned.index[i.indices] for i in found}
+    buf = io.BytesIO()
+    np.savez(buf, **rows)
+    pics = {}
+    for name, img in (("bev.png", bev_picture(bev)), ("bev_instances.png", instances_picture(bev, found))):
+        pics[name] = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()
+    store.put(key, {"instances.json": json_bytes({"instances": docs}), "rows.npz": buf.getvalue(), **pics},
+              meta={"seconds": seconds, "masks": len(masks), "backend": s_cfg.backend,
+                    "image_px": list(bev.shape)})
+    return key
+
+
+@task(name="normalize", cache_key_fn=_key)
+def normalize_instance(store_url: str, key: str, scan_key: str, seg_key: str, instance_id: int,
+                       config: dict) -> str:
+    from zvec_core.cloud import PointCloud
+    from zvec_core.config import NormalizeConfig
+
+    store = ArtifactStore(store_url)
+    scan = store.get_cloud(scan_key)
+    with np.load(__import__("io").BytesIO(store.get_bytes(seg_key, "rows.npz"))) as z:
+        rows = z[f"i{instance_id}"]
+    canonical, transform = normalize_mod.normalize(scan.xyz[rows], NormalizeConfig.model_validate(config))
+    digest = hashlib.sha256(canonical.tobytes()).hexdigest()
+    store.put_cloud(key, PointCloud(canonical), extra={"transform.json": transform.model_dump_json().encode(),
+                                                       "rows.npy": array_bytes(rows)},
+                    meta={"points_sha256": digest, "instance_id": instance_id})
+    return key
+
+
+@task(name="complete", cache_key_fn=_key, retries=2, retry_delay_seconds=5)
+def complete_instance(store_url: str, key: str, canon_key: str, config: dict) -> str:
+    """Complete one canonical vehicle (retried: model loads and GPU memory can fail)."""
+    from zvec_core.cloud import PointCloud
+    from zvec_core.config import CompleteConfig
+
+    store = ArtifactStore(store_url)
+    canonical = store.get_cloud(canon_key).xyz
+    t0 = time.perf_counter()
+    done = complete_mod.get_completer(CompleteConfig.model_validate(config)).complete(canonical)
+    seconds = time.perf_counter() - t0
+    cloud = PointCloud(done.points, attributes={"generated": done.generated.astype(np.uint8)})
+    store.put_cloud(key, cloud, extra={"info.json": json_bytes(done.info)},
+                    meta={"seconds": seconds, "generated": done.n_generated})
+    return key
+
+
+def restore(store: ArtifactStore, canon_key: str, done_key: str):
+    """(measured scan rows, generated points in scan-local coordinates, transform)."""
+    from zvec_core.normalize import CanonicalTransform
+
+    t = CanonicalTransform.model_validate_json(store.get_bytes(canon_key, "transform.json"))
+    rows = store.get_array(canon_key, "rows.npy")
+    done = store.get_cloud(done_key)
+    gen = done.attributes["generated"].astype(bool)
+    return rows, t.inverse(done.xyz[gen]), t, done
+
+
+recompose = recompose_mod.recompose

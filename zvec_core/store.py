@@ -1,0 +1,149 @@
+"""Content-addressed artifact store (DESIGN.md "Caching and orchestration").
+
+An artifact is a folder ``<root>/<key[:2]>/<key>/`` of files plus ``_artifact.json`` listing
+each file's SHA-256. The key of an artifact is the hash of what made it — input keys,
+stage name, stage config, stage code version (:func:`artifact_key`); a scan's key is the
+hash of its bytes. Writes are atomic (temporary name, then rename; the record last), so a
+reader sees a complete artifact or none. :meth:`ArtifactStore.verify` re-hashes the files:
+an artifact whose file is missing or whose checksum is wrong is recomputed, never trusted.
+
+The root is a local folder by default or any fsspec URL (``s3://bucket/zvec``,
+``gcs://…``, ``file:///mnt/shared``) so that workers on other machines read the same
+artifacts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from .cloud import PointCloud
+
+RECORD = "_artifact.json"
+
+
+def artifact_key(stage: str, version: str, config: dict | None = None, *inputs: str) -> str:
+    """SHA-256 of (stage, code version, canonical JSON of the config, input keys)."""
+    doc = json.dumps({"stage": stage, "version": version, "config": config or {},
+                      "inputs": list(inputs)}, sort_keys=True, default=str)
+    return hashlib.sha256(doc.encode()).hexdigest()
+
+
+def bytes_key(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+class ArtifactStore:
+    """Artifacts under ``root`` (a path or fsspec URL)."""
+
+    def __init__(self, root: str | os.PathLike):
+        import fsspec
+
+        root = str(root)
+        self.fs, self.root = fsspec.core.url_to_fs(root)
+        self.url = root
+        self.fs.makedirs(self.root, exist_ok=True)
+
+    def _dir(self, key: str) -> str:
+        return f"{self.root}/{key[:2]}/{key}"
+
+    def path(self, key: str, name: str) -> str:
+        return f"{self._dir(key)}/{name}"
+
+    # ----------------------------------------------------------------- write
+    def put(self, key: str, files: dict[str, bytes], meta: dict | None = None) -> str:
+        """Store ``files`` (name → bytes) as artifact ``key`` atomically; returns ``key``."""
+        d = self._dir(key)
+        self.fs.makedirs(d, exist_ok=True)
+        sums = {}
+        for name, data in files.items():
+            self._atomic(f"{d}/{name}", data)
+            sums[name] = hashlib.sha256(data).hexdigest()
+        record = {"key": key, "files": sums, "meta": meta or {}}
+        self._atomic(f"{d}/{RECORD}", json.dumps(record, indent=1, default=str).encode())
+        return key
+
+    def _atomic(self, path: str, data: bytes) -> None:
+        tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
+        with self.fs.open(tmp, "wb") as f:
+            f.write(data)
+        self.fs.mv(tmp, path)
+
+    def put_cloud(self, key: str, cloud: PointCloud, *, extra: dict[str, bytes] | None = None,
+                  meta: dict | None = None) -> str:
+        import pyarrow.parquet as pq
+
+        from .io import cloud_to_table
+
+        buf = io.BytesIO()
+        pq.write_table(cloud_to_table(cloud), buf, compression="zstd")
+        return self.put(key, {"cloud.parquet": buf.getvalue(), **(extra or {})}, meta)
+
+    # ----------------------------------------------------------------- read
+    def record(self, key: str) -> dict | None:
+        try:
+            with self.fs.open(self.path(key, RECORD), "rb") as f:
+                return json.loads(f.read())
+        except (FileNotFoundError, json.JSONDecodeError, OSError):
+            return None
+
+    def verify(self, key: str) -> bool:
+        """True if the artifact's record exists and every file matches its checksum."""
+        rec = self.record(key)
+        if not rec:
+            return False
+        for name, digest in rec["files"].items():
+            try:
+                with self.fs.open(self.path(key, name), "rb") as f:
+                    if hashlib.sha256(f.read()).hexdigest() != digest:
+                        return False
+            except (FileNotFoundError, OSError):
+                return False
+        return True
+
+    def get_bytes(self, key: str, name: str) -> bytes:
+        with self.fs.open(self.path(key, name), "rb") as f:
+            return f.read()
+
+    def get_json(self, key: str, name: str) -> dict:
+        return json.loads(self.get_bytes(key, name))
+
+    def get_cloud(self, key: str, name: str = "cloud.parquet") -> PointCloud:
+        import pyarrow.parquet as pq
+
+        from .io import table_to_cloud
+
+        return table_to_cloud(pq.read_table(io.BytesIO(self.get_bytes(key, name))))
+
+    def get_array(self, key: str, name: str) -> np.ndarray:
+        return np.load(io.BytesIO(self.get_bytes(key, name)), allow_pickle=False)
+
+    def meta(self, key: str) -> dict:
+        rec = self.record(key)
+        return rec["meta"] if rec else {}
+
+
+def json_bytes(doc: dict) -> bytes:
+    return json.dumps(doc, indent=1, sort_keys=True, default=_default).encode()
+
+
+def array_bytes(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(arr), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o).__name__)
