@@ -74,7 +74,8 @@ def complete_via_deployment(deployment: str, store: str, key: str, canon_key: st
     from prefect.deployments import run_deployment
 
     run = run_deployment(deployment, parameters={"store": store, "key": key, "canon_key": canon_key,
-                                                 "config": config}, timeout=None)
+                                                 "config": config}, timeout=None,
+                         poll_interval=2)
     if run.state is None or not run.state.is_completed():
         raise RuntimeError(f"complete-instance run {run.name} ended {run.state.name if run.state else 'unknown'}")
     return key

@@ -29,7 +29,8 @@ def test_help_lists_the_commands():
     assert result.exit_code == 0
     commands = set(typer.main.get_command(app).commands)
     # every command that exists works (tests below); later ones are added when they do
-    assert commands == {"ablation", "eval", "info", "preprocess", "segment", "synth", "synth-vehicle"}
+    assert commands == {"ablation", "demo", "eval", "info", "preprocess", "run", "segment", "synth",
+                        "synth-vehicle"}
     for command in commands:
         assert command in result.output
         sub = runner.invoke(app, [command, "--help"])
@@ -78,6 +79,8 @@ def test_synth_vehicle(tmp_path, capsys):
         (["synth", "{tmp}/g.laz", "--noise", "-1"], "bad setting noise"),
         (["synth-vehicle", "{tmp}/c.ply", "--view", "under"], "unknown view"),
         (["preprocess", "{tmp}/missing.laz", "--out", "{tmp}/g.laz"], "missing.laz: no such file"),
+        (["run", "{tmp}/bad.ply", "--out", "{tmp}/g"], "bad.ply: not a PLY file"),
+        (["run", "{tmp}/bad.ply", "--out", "{tmp}/g", "--completer", "magic"], "complete.backend"),
         (["preprocess", "{tmp}/bad.ply", "--out", "{tmp}/g.laz"], "bad.ply: not a PLY file"),
         (["preprocess", "{tmp}/bad.ply", "--out", "{tmp}/g.laz", "--config", "{tmp}/neg.toml"],
          "bad setting denoise.ror_radius"),

@@ -1,0 +1,196 @@
+"""The scan flow end to end under the Prefect test server: outputs, caching, failures."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from zvec_core.io import read_cloud
+from zvec_core.synth import GarageConfig, make_garage, save_scan
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def garage(tmp_path_factory):
+    d = tmp_path_factory.mktemp("garage")
+    g = make_garage(GarageConfig(seed=7, size=(20.0, 15.0), cars=6, points=500_000,
+                                 surface_density=20))
+    return g, save_scan(g, d / "g.laz")["scan"]
+
+
+def _files(run: Path) -> dict[str, bytes]:
+    return {p.relative_to(run).as_posix(): p.read_bytes() for p in sorted(run.rglob("*"))
+            if p.is_file() and p.name not in ("manifest.json", "report.html")}
+
+
+def _check_run(run: Path) -> None:
+    res = subprocess.run([sys.executable, str(ROOT.parent / "shared" / "tools" / "check_run.py"), str(run)],
+                         capture_output=True, text=True)
+    if (ROOT.parent / "shared" / "tools" / "check_run.py").is_file():
+        assert res.returncode == 0, res.stdout
+
+
+def test_end_to_end_then_all_cached_and_identical(garage, tmp_path):
+    from flows.scan import scan_flow
+
+    g, scan = garage
+    store = str(tmp_path / "store")
+    m1 = scan_flow(str(scan), str(tmp_path / "run1"), None, store)
+    s = m1["summary"]
+    assert s["completed"] >= 5 and s["failed"] == 0
+    assert all(d["cache"] == "miss" for d in m1["instances"] if d["status"] == "completed")
+    run1 = tmp_path / "run1"
+    _check_run(run1)
+    scene = read_cloud(run1 / "scene_completed.laz")
+    assert {"instance_id", "completed"} <= set(scene.attributes)
+    assert scene.meta["las"]["offsets"] == read_cloud(scan).meta["las"]["offsets"]
+    assert int(scene.attributes["completed"].sum()) == s["generated_points"] > 0
+    doc = json.loads((run1 / "manifest.json").read_text())
+    assert doc["schema"] == "zvec.run/1" and doc["input"]["points"] == len(g.cloud)
+    assert (run1 / "report.html").read_text().count("<tr>") > s["completed"]
+
+    m2 = scan_flow(str(scan), str(tmp_path / "run2"), None, store)
+    assert all(d["cache"] == "hit" for d in m2["instances"] if d["status"] == "completed")
+    assert _files(run1) == _files(tmp_path / "run2")  # byte-identical outputs
+
+
+def test_config_change_recomputes_that_stage_and_after(garage, tmp_path):
+    from flows.scan import scan_flow
+    from tasks import stages
+
+    _, scan = garage
+    store = str(tmp_path / "store")
+    scan_flow(str(scan), str(tmp_path / "a"), None, store)
+    calls = []
+    original = stages.segment_scan.fn
+
+    def spy(*args, **kwargs):
+        calls.append("segment")
+        return original(*args, **kwargs)
+
+    # completer config changes: segmentation stays cached, every completion reruns
+    m = scan_flow(str(scan), str(tmp_path / "b"), {"complete": {"prior": {"symmetry": False}}}, store)
+    assert all(d["cache"] == "miss" for d in m["instances"] if d["status"] == "completed")
+    from zvec_core.store import ArtifactStore
+
+    st = ArtifactStore(store)
+    seg_keys = [p.name for p in Path(store).glob("*/*") if (p / "instances.json").is_file()]
+    assert len(seg_keys) == 1  # one segmentation artifact for both runs
+    del spy, calls, st
+    # filter config changes: new segmentation artifact, completions for unchanged vehicles hit
+    m = scan_flow(str(scan), str(tmp_path / "c"), {"filter": {"n_min": 301}}, store)
+    seg_keys = [p.name for p in Path(store).glob("*/*") if (p / "instances.json").is_file()]
+    assert len(seg_keys) == 2
+    assert all(d["cache"] == "hit" for d in m["instances"] if d["status"] == "completed")
+
+
+def test_failed_vehicle_fails_alone_and_rerun_redoes_only_it(garage, tmp_path, monkeypatch):
+    from flows.scan import VehiclesFailed, scan_flow
+    from zvec_core.complete import _prior
+
+    _, scan = garage
+    store = str(tmp_path / "store")
+    import flows.scan
+
+    original = _prior.PriorCompleter.complete
+    seen, doomed = [], []
+
+    def flaky(self, partial):  # one vehicle (the first one asked) always fails
+        seen.append(len(partial))
+        if not doomed:
+            doomed.append(len(partial))
+        if len(partial) == doomed[0]:
+            raise RuntimeError("injected failure")
+        return original(self, partial)
+
+    monkeypatch.setattr(_prior.PriorCompleter, "complete", flaky)
+    monkeypatch.setattr(flows.scan, "complete_instance",
+                        flows.scan.complete_instance.with_options(retries=0))
+    with pytest.raises(VehiclesFailed) as info:
+        scan_flow(str(scan), str(tmp_path / "r1"), None, store)
+    m = info.value.manifest
+    failed = [d for d in m["instances"] if d["status"] == "failed"]
+    assert len(failed) == 1 and "injected failure" in failed[0]["reason"]
+    assert m["summary"]["completed"] >= 4
+    assert (tmp_path / "r1" / "scene_completed.laz").is_file()
+    _check_run(tmp_path / "r1")
+    n_first = len(set(seen))
+    monkeypatch.setattr(_prior.PriorCompleter, "complete", original)
+    m2 = scan_flow(str(scan), str(tmp_path / "r2"), None, store)
+    assert m2["summary"]["failed"] == 0
+    redone = [d for d in m2["instances"] if d["cache"] == "miss"]
+    assert [d["id"] for d in redone] == [failed[0]["id"]]
+    assert n_first >= 5  # every vehicle was attempted in the first run
+
+
+def test_damaged_cache_is_recomputed(garage, tmp_path):
+    from flows.scan import scan_flow
+
+    _, scan = garage
+    store = tmp_path / "store"
+    m1 = scan_flow(str(scan), str(tmp_path / "r1"), None, str(store))
+    done = [p for p in store.glob("*/*/cloud.parquet") if (p.parent / "info.json").is_file()]
+    victim = done[0]
+    victim.write_bytes(b"garbage")  # a corrupt completion artifact
+    m2 = scan_flow(str(scan), str(tmp_path / "r2"), None, str(store))
+    misses = [d for d in m2["instances"] if d["cache"] == "miss"]
+    assert len(misses) == 1
+    assert m2["summary"]["completed"] == m1["summary"]["completed"]
+
+
+def test_gpu_pool_fanout_through_a_served_deployment(garage, tmp_path):
+    """``fanout = "gpu-pool"``: one complete-instance deployment run per vehicle, served
+    here on CPU by ``flow.serve`` in a subprocess against the test server."""
+    import os
+    import time
+
+    from prefect.client.orchestration import get_client
+    from prefect.settings import PREFECT_API_URL
+
+    from flows.scan import scan_flow
+
+    _, scan = garage
+    env = {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value(),
+           "PREFECT_RUNNER_POLL_FREQUENCY": "1", "PYTHONPATH": str(ROOT)}
+    server = subprocess.Popen(
+        [sys.executable, "-c", "from flows.scan import complete_instance_flow as f; "
+         "f.serve(name='zvec-complete-instance', limit=2)"],
+        env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        with get_client(sync_client=True) as client:
+            for _ in range(120):
+                try:
+                    client.read_deployment_by_name("complete-instance/zvec-complete-instance")
+                    break
+                except Exception:
+                    time.sleep(0.5)
+        store = str(tmp_path / "store")
+        m = scan_flow(str(scan), str(tmp_path / "run"), {"fanout": "gpu-pool"}, store)
+        assert m["summary"]["completed"] >= 5 and m["summary"]["failed"] == 0
+        assert m["stages"]["complete"]["fanout"] == "gpu-pool"
+        with get_client(sync_client=True) as client:
+            runs = client.read_flow_runs()
+        children = [r for r in runs if r.parameters.get("canon_key")]
+        assert len(children) == m["summary"]["completed"]
+        assert all(r.state.is_completed() for r in children)
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+
+
+def test_zvec_run_command(garage, tmp_path, capsys):
+    from zvec_core.cli import main
+
+    _, scan = garage
+    with pytest.raises(SystemExit) as info:
+        main(["run", str(scan), "--out", str(tmp_path / "run"), "--store", str(tmp_path / "store")])
+    out = capsys.readouterr().out
+    assert info.value.code in (0, None)
+    assert "vehicles completed" in out and "report.html" in out
+    assert (tmp_path / "run" / "report.html").is_file()
