@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.zvec-installed
 EXTRAS := dev,sam3,genpc
 DEMO   := demo_out
 
-.PHONY: setup sysdeps test demo clean
+.PHONY: setup sysdeps test demo clean deploy
 
 setup: $(STAMP)
 
@@ -35,3 +35,10 @@ demo: setup
 
 clean:
 	rm -rf $(DEMO) .pytest_cache
+
+# Register the deployments with the Prefect server in PREFECT_API_URL (work pools cpu, gpu).
+deploy: setup
+	-$(BIN)/prefect work-pool create cpu --type process
+	-$(BIN)/prefect work-pool create gpu --type process
+	$(BIN)/prefect work-pool set-concurrency-limit gpu 1
+	$(BIN)/prefect deploy --all --prefect-file deployments/prefect.yaml

@@ -23,6 +23,12 @@ from .stages import restore
 SCHEMA = "zvec.run/1"
 
 
+def _preprocess_stage(stage_seconds: dict, record: PreprocessRecord) -> dict:
+    doc = json.loads(record.model_dump_json())
+    steps = doc.pop("seconds")
+    return {**stage_seconds.get("preprocess", {}), **doc, "seconds_by_step": steps}
+
+
 def _scene_ext(input_format: str) -> str:
     return {"las": "las", "laz": "laz"}.get(input_format, "ply")
 
@@ -105,8 +111,7 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
                "cache_hits": sum(d["cache"] == "hit" for d in docs),
                "cleaned_points": len(cleaned_rows)}
     manifest = {"schema": SCHEMA, "input": input_doc, "config": config,
-                "stages": {**stage_seconds, "preprocess": {**stage_seconds.get("preprocess", {}),
-                                                           **json.loads(record.model_dump_json())}},
+                "stages": {**stage_seconds, "preprocess": _preprocess_stage(stage_seconds, record)},
                 "instances": docs, "summary": summary,
                 "files": {"scene": f"scene_completed.{ext}", "report": "report.html",
                           "figures": ["figures/bev.png", "figures/bev_instances.png"]}}

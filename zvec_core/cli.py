@@ -469,6 +469,80 @@ def demo(
     evaluate(out / "run", scan_path, 0.5, False)  # the sample has ground truth: score it
 
 
+@app.command()
+def complete(
+    partial: Path = typer.Argument(..., help="One vehicle's partial cloud (.ply .las .laz .pcd .parquet)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Completed cloud to write; attribute 'completed' marks generated points."),
+    up: str = typer.Option("z", help="Up axis of the input: z (scans) or y."),
+    completer: str = typer.Option("prior", help="prior (default) or none."),
+    canonical: Optional[Path] = typer.Option(None, help="Also write the canonical completed cloud here."),
+) -> None:
+    """Complete one vehicle: normalise, complete, restore to the input frame.
+
+    Observed points keep their coordinates and attributes; generated points get
+    completed = 1 (intensity and gps_time from the vehicle's median).
+    """
+    from .cloud import PointCloud
+    from .complete import get_completer
+    from .config import CompleteConfig, NormalizeConfig, load_config
+    from .io import format_of, read_cloud, write_cloud
+    from .normalize import normalize
+    from .recompose import generated_attributes
+
+    format_of(out)
+    if up not in ("z", "y"):
+        raise ConfigError(f"--up must be z or y, got {up!r}")
+    impl = get_completer(load_config(CompleteConfig, {"backend": completer}))
+    cloud = read_cloud(partial)
+    t0 = time.perf_counter()
+    canon, t = normalize(cloud.xyz, NormalizeConfig(input_frame=f"{up}_up"))
+    done = impl.complete(canon)
+    gen = t.inverse(done.points[done.generated])
+    rows = np.arange(len(cloud))
+    attrs = {k: np.concatenate([v, generated_attributes(cloud, rows, len(gen))[k]])
+             for k, v in cloud.attributes.items()}
+    attrs["completed"] = np.r_[np.zeros(len(cloud), np.uint8), np.ones(len(gen), np.uint8)]
+    result = PointCloud(np.concatenate([cloud.xyz, gen]), origin=cloud.origin,
+                        index=np.r_[cloud.index, np.full(len(gen), -1)], attributes=attrs,
+                        meta=cloud.meta)
+    write_cloud(out, result)
+    if canonical is not None:
+        write_cloud(canonical, PointCloud(done.points, attributes={"completed": done.generated.astype(np.uint8)}))
+    console.print(f"[green]wrote[/] {out}: {len(cloud):,} observed + {len(gen):,} generated points "
+                  f"({impl.name}, {time.perf_counter() - t0:.2f} s)")
+
+
+@app.command("robustness")
+def robustness_cmd(
+    inputs: list[Path] = typer.Argument(..., help="Partial vehicle clouds (e.g. ../shared/data/waymo_car/*.ply)."),
+    up: str = typer.Option("z", help="Up axis of the inputs: z or y."),
+    completer: str = typer.Option("prior", help="prior or none."),
+    seed: int = typer.Option(0, help="Downsampling seed."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+) -> None:
+    """Paper Table 3: downsample inputs to 50/25/10/5/1 %, complete, report KL divergences
+    of completed(down) vs raw(down), raw(full) and completed(full)."""
+    from .complete import get_completer
+    from .config import CompleteConfig, NormalizeConfig, load_config
+    from .io import read_cloud
+    from .robustness import robustness
+
+    impl = get_completer(load_config(CompleteConfig, {"backend": completer}))
+    clouds = [read_cloud(p).xyz for p in inputs]
+    with console.status(f"[bold]completing {len(clouds)} inputs at 5 sparsity levels…", spinner="dots"):
+        res = robustness(impl, clouds, seed=seed, normalize_config=NormalizeConfig(input_frame=f"{up}_up"))
+    if as_json:
+        typer.echo(json.dumps({str(k): v for k, v in res.items()}, indent=1))
+        return
+    t = Table(title=f"KL divergence under downsampling ({impl.name}, {len(clouds)} inputs; ↓)", title_justify="left")
+    for col in ("retained", "completed vs raw (down)", "completed vs raw (full)", "completed vs completed (full)"):
+        t.add_column(col, justify="right")
+    for r, row in res.items():
+        t.add_row(f"{100 * r:g} %", f"{row['vs_raw_down']:.4f}", f"{row['vs_raw_full']:.4f}",
+                  f"{row['vs_completed_full']:.4f}")
+    console.print(t)
+
+
 def _first_error(exc: Exception) -> str:
     errors = getattr(exc, "errors", None)
     if callable(errors):

@@ -29,8 +29,8 @@ def test_help_lists_the_commands():
     assert result.exit_code == 0
     commands = set(typer.main.get_command(app).commands)
     # every command that exists works (tests below); later ones are added when they do
-    assert commands == {"ablation", "demo", "eval", "info", "preprocess", "run", "segment", "synth",
-                        "synth-vehicle"}
+    assert commands == {"ablation", "complete", "demo", "eval", "info", "preprocess", "robustness",
+                        "run", "segment", "synth", "synth-vehicle"}
     for command in commands:
         assert command in result.output
         sub = runner.invoke(app, [command, "--help"])
@@ -171,3 +171,25 @@ def test_ablation_command(capsys):
     table = json.loads(stdout)
     assert set(table) == {"none", "center", "orient", "full"}
     assert set(table["full"]) == {"chamfer_l1", "chamfer_l2", "emd", "sinkhorn"}
+
+
+def test_complete_and_robustness_commands(tmp_path, capsys):
+    from zvec_core.cloud import PointCloud
+    from zvec_core.io import write_cloud
+    from zvec_core.synth import make_partial_vehicle
+
+    pv = make_partial_vehicle(3, view="side", points=3000)
+    src = write_cloud(tmp_path / "car.laz", PointCloud.from_world(
+        pv.points + [537000.0, 4813000.0, 100.0],
+        attributes={"intensity": np.full(3000, 900, np.uint16)}))
+    code, stdout, _ = run_main(["complete", str(src), "--out", str(tmp_path / "done.laz")], capsys)
+    assert code == 0
+    done, orig = read_cloud(tmp_path / "done.laz"), read_cloud(src)
+    flag = done.attributes["completed"]
+    assert flag.sum() > 500 and (flag == 0).sum() == len(orig)
+    assert np.abs(done.world[flag == 0] - orig.world).max() < 1e-6  # observed points untouched
+    assert set(done.attributes["intensity"][flag == 1]) == {900}
+    code, stdout, _ = run_main(["robustness", str(src), "--json"], capsys)
+    res = json.loads(stdout)
+    assert set(res) == {"0.5", "0.25", "0.1", "0.05", "0.01"}
+    assert all(v["vs_raw_full"] >= 0 for v in res.values())
