@@ -195,6 +195,9 @@ class PriorConfig(_Stage):
     )
     density_k: int = Field(8, ge=2, description="neighbours for the observed spacing (generated density matches it)")
     max_points: int = Field(20000, ge=100, description="cap on generated points per vehicle")
+    target_points: int = Field(
+        16384, ge=100, description="generated points are never sparser than a surface of this many (GenPC: 16 384)"
+    )
     fit_iterations: int = Field(150, ge=1, description="Chamfer fitting steps of the body")
     seed: int = Field(0, description="random seed (sampling)")
 

@@ -217,3 +217,30 @@ def reference_metrics(generated: np.ndarray, reference: np.ndarray) -> dict:
     l1, l2 = chamfer(generated, reference)
     return {"kl": kl_occupancy(reference, generated), "emd": emd(generated, reference),
             "sinkhorn": sinkhorn(generated, reference), "chamfer_l1": l1, "chamfer_l2": l2}
+
+
+def uniform_resample(points: np.ndarray, n: int = 16384) -> np.ndarray:
+    """About ``n`` points spread evenly over ``points``: one per cell of a voxel grid whose
+    edge is searched (bisection) so that the occupied cells number ≈ n. Stands in for the
+    farthest-point sampling to 16 384 points that GenPC evaluates on (NOTES.md), at a
+    fraction of its cost; clouds with ≤ n points come back unchanged."""
+    if len(points) <= n:
+        return points
+    lo = points.min(axis=0)
+    ext = float(np.ptp(points, axis=0).max())
+
+    def pick(size):
+        key = np.floor((points - lo) / size).astype(np.int64)
+        dims = key.max(axis=0) + 1
+        flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+        _, first = np.unique(flat, return_index=True)
+        return first
+
+    a, b = ext / 2000, ext / 4
+    for _ in range(18):
+        mid = np.sqrt(a * b)
+        if len(pick(mid)) > n:
+            a = mid
+        else:
+            b = mid
+    return points[np.sort(pick(b))]

@@ -4,7 +4,9 @@ Each input is randomly downsampled (fixed seed) to 50, 25, 10, 5 and 1 % of its 
 completed; KL divergences of 3-D occupancy histograms (:func:`metrics.kl_occupancy`, 32³
 bins over the common box) compare completed(down) with raw(down), with raw(full), and with
 completed(full). Everything happens in the canonical frame of the full input, so the
-histograms of one input share their box."""
+histograms of one input share their box. Completed clouds are resampled evenly to 16 384
+points first (GenPC evaluates on 16 384 farthest-point samples): a completion's density
+should not echo the density of its input."""
 
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ import numpy as np
 
 from .complete import Completer
 from .config import NormalizeConfig
-from .metrics import kl_occupancy
+from .metrics import kl_occupancy, uniform_resample
 from .normalize import normalize
 
 RATIOS = (0.5, 0.25, 0.1, 0.05, 0.01)
@@ -25,13 +27,13 @@ def robustness(completer: Completer, inputs: list[np.ndarray], *, ratios=RATIOS,
     acc = {r: {"vs_raw_down": [], "vs_raw_full": [], "vs_completed_full": []} for r in ratios}
     for pts in inputs:
         canonical, t = normalize(pts, normalize_config)
-        full = completer.complete(canonical).points
+        full = uniform_resample(completer.complete(canonical).points)
         for r in ratios:
             k = max(int(round(r * len(canonical))), min_points)
             if k >= len(canonical) and r < 1:
                 k = len(canonical)
             down = canonical[rng.choice(len(canonical), k, replace=False)]
-            done = completer.complete(down).points
+            done = uniform_resample(completer.complete(down).points)
             acc[r]["vs_raw_down"].append(kl_occupancy(down, done))
             acc[r]["vs_raw_full"].append(kl_occupancy(canonical, done))
             acc[r]["vs_completed_full"].append(kl_occupancy(full, done))

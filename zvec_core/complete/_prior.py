@@ -39,6 +39,8 @@ from . import Completion
 _EXPONENTS = (2.5, 3.0, 4.0, 5.0, 6.0, 8.0)
 _TUMBLEHOME = (0.0, 0.1, 0.2, 0.3)
 _BELT = 0.62  # belt line as a share of the height above the underbody
+# outer surface of a unit-length car in the canonical frame (sides, roof/hood, ends), ≈
+_SURFACE_AREA = 1.6
 
 
 def observed_spacing(points: np.ndarray, k: int = 8) -> float:
@@ -164,14 +166,19 @@ class PriorCompleter:
         info: dict = {}
         if len(p) < 20:
             return Completion(p.copy(), np.zeros(len(p), bool), {"skipped": "fewer than 20 points"})
-        spacing = observed_spacing(p, cfg.density_k)
-        cover = max(cfg.coverage_radius, 1.5 * spacing)
+        observed = observed_spacing(p, cfg.density_k)
+        # generated points follow the observed spacing, but never sparser than a surface of
+        # ``target_points`` (GenPC outputs a fixed 20 k); a sparse observation covers only
+        # what lies within ``coverage_radius`` of its points, so the completion of a 1 %
+        # subsample looks like the completion of the whole
+        spacing = min(observed, math.sqrt(_SURFACE_AREA / cfg.target_points))
+        cover = cfg.coverage_radius if observed > 1.5 * spacing else max(cfg.coverage_radius, 1.5 * spacing)
         tree = cKDTree(p)
         z0, residual = symmetry_plane(p)
         if residual > cfg.symmetry_max_residual:
             z0 = _width_prior_plane(p)
             info["symmetry"] = "fallback: width prior from the seen side"
-        info.update(z0=z0, symmetry_residual=residual, spacing=spacing)
+        info.update(z0=z0, symmetry_residual=residual, spacing=spacing, observed_spacing=observed)
         generated = []
         mirrored = np.zeros((0, 3))
         if cfg.symmetry:
@@ -183,8 +190,15 @@ class PriorCompleter:
         if cfg.body:
             support = np.concatenate([p, mirrored])
             base = float(np.percentile(p[:, 1], 1)) + 0.03  # underbody just above the wheels' bottom
-            n_st = int(np.clip((support[:, 0].max() - support[:, 0].min()) / 0.025, 8, 64))
+            # stations of ~2.5 % of the length, but with ≥ ~20 points each (sparse inputs)
+            n_st = int(np.clip(min((support[:, 0].max() - support[:, 0].min()) / 0.025,
+                                   len(support) / 20), 4, 64))
             centres, half, top = _stations(support, z0, base + 0.02, n_st)
+            # a body is about as wide along its length as its widest part: a station that
+            # saw few side points must not make it narrow
+            above = support[:, 1] > base + 0.02
+            if above.any():
+                half = np.maximum(half, 0.9 * np.percentile(np.abs(support[above, 2] - z0), 98))
             top = np.maximum(top, base + 0.05)
             sample = p if len(p) <= 3000 else p[np.random.default_rng(cfg.seed).choice(len(p), 3000, replace=False)]
             best = (np.inf, 4.0, 0.0)
