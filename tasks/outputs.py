@@ -10,6 +10,7 @@ import numpy as np
 from prefect import task
 
 from zvec_core.cloud import PointCloud
+from zvec_core.figures import save_vehicle
 from zvec_core.io import FORMATS, format_of, write_cloud
 from zvec_core.metrics import chamfer, kl_occupancy, no_reference_metrics
 from zvec_core.preprocess import PreprocessRecord
@@ -84,8 +85,11 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
                                attributes={"completed": np.r_[np.zeros(len(rows), np.uint8),
                                                               np.ones(len(generated), np.uint8)]})
         write_cloud(out_p / base / "completed.ply", completed)
+        picture = Path("figures") / f"vehicle_{inst['id']}.png"
+        save_vehicle(out_p / picture, done.xyz, done.attributes["generated"].astype(bool))
         doc["files"].update(completed=(base / "completed.ply").as_posix(),
-                            canonical_completed=(base / "canonical_completed.ply").as_posix())
+                            canonical_completed=(base / "canonical_completed.ply").as_posix(),
+                            picture=picture.as_posix())
         l1, l2 = chamfer(done.xyz, canon.xyz)
         doc.update(status="completed", reason=None, transform=json.loads(transform.model_dump_json()),
                    cache=v.get("cache", "miss"),

@@ -72,3 +72,24 @@ def instances_picture(bev: BEVImage, instances) -> np.ndarray:
 
 def save_bev_instances(path: str | os.PathLike, bev: BEVImage, instances) -> None:
     _write_png(path, instances_picture(bev, instances))
+
+
+def vehicle_picture(canonical: np.ndarray, generated: np.ndarray, size: int = 240) -> np.ndarray:
+    """Side (x–y) and top (x–z) views of a canonical vehicle: measured points green,
+    generated points orange (RGB uint8, two panels side by side)."""
+    panels = []
+    for a, b in ((0, 1), (0, 2)):
+        img = np.full((size // 2, size, 3), 255, np.uint8)
+        for mask, colour in ((generated, (230, 120, 20)), (~generated, (20, 150, 60))):
+            p = canonical[mask]
+            u = ((p[:, a] + 0.55) / 1.1 * (size - 1)).astype(int)
+            v = ((0.5 - p[:, b] / 1.1) * (size // 2 - 1)).astype(int)
+            ok = (u >= 0) & (u < size) & (v >= 0) & (v < size // 2)
+            img[v[ok], u[ok]] = colour
+        panels.append(img)
+    sep = np.full((size // 2, 4, 3), 200, np.uint8)
+    return np.concatenate([panels[0], sep, panels[1]], axis=1)
+
+
+def save_vehicle(path: str | os.PathLike, canonical: np.ndarray, generated: np.ndarray) -> None:
+    _write_png(path, vehicle_picture(canonical, generated))

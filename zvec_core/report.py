@@ -33,6 +33,8 @@ def write_report(out: Path, manifest: dict) -> Path:
             f"<td>{_fmt(i.get('cache'))}</td>"
             + "".join(f"<td><a href='{html.escape(p)}'>{k}</a></td>" for k, p in (i.get('files') or {}).items()
                       if k in ("partial", "completed"))
+            + (f"<td><img src='{html.escape(i['files']['picture'])}' width=240></td>"
+               if (i.get('files') or {}).get('picture') else "")
             + "</tr>")
     stages = "".join(f"<tr><td>{html.escape(k)}</td><td>{_fmt(v.get('seconds') if isinstance(v, dict) else v)}</td></tr>"
                      for k, v in manifest["stages"].items())
@@ -48,7 +50,8 @@ Scene: <a href="{html.escape(manifest['files']['scene'])}">{html.escape(manifest
 <h2>Bird's-eye view</h2><p>Pseudo-colour (R = height, B = 1 − height) and the instances found (red: rejected).</p>
 <img src="figures/bev.png" alt="BEV"><img src="figures/bev_instances.png" alt="instances">
 <h2>Vehicles</h2><table><tr><th>id</th><th>status</th><th>reason</th><th>points</th><th>generated</th>
-<th>length m</th><th>width m</th><th>height m</th><th>KL vs partial</th><th>CD-L1 vs partial</th><th>cache</th><th colspan=2>files</th></tr>
+<th>length m</th><th>width m</th><th>height m</th><th>KL vs partial</th><th>CD-L1 vs partial</th><th>cache</th><th colspan=2>files</th>
+<th>side and top view (green measured, orange generated)</th></tr>
 {''.join(rows)}</table>
 <h2>Stages</h2><table><tr><th>stage</th><th>seconds</th></tr>{stages}</table>
 <p>Details: <a href="manifest.json">manifest.json</a></p></body></html>"""
