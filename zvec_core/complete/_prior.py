@@ -59,10 +59,12 @@ def symmetry_plane(points: np.ndarray, *, quantile: float = 30.0, margin: float 
     alone would otherwise mirror onto itself about its own plane), and at least a fifth
     of the points must vote; otherwise the candidate scores infinity.
     """
-    tree = cKDTree(points)
     n = len(points)
-    sample = points if n <= 4000 else points[np.random.default_rng(1).choice(n, 4000, replace=False)]
+    rng = np.random.default_rng(1)
+    tree = cKDTree(points if n <= 20000 else points[rng.choice(n, 20000, replace=False)])
+    sample = points if n <= 2000 else points[rng.choice(n, 2000, replace=False)]
     lo, hi = points[:, 2].min(), points[:, 2].max()
+    cap = 0.1  # distances beyond are "no counterpart" (and stop the search early)
 
     def score(z0: float) -> float:
         far = np.abs(sample[:, 2] - z0) > margin
@@ -70,8 +72,8 @@ def symmetry_plane(points: np.ndarray, *, quantile: float = 30.0, margin: float 
             return np.inf
         m = sample[far].copy()
         m[:, 2] = 2 * z0 - m[:, 2]
-        d, _ = tree.query(m, k=1)
-        return float(np.percentile(d, quantile))
+        d, _ = tree.query(m, k=1, distance_upper_bound=cap)
+        return float(np.percentile(np.minimum(d, cap), quantile))
 
     grid = np.linspace(lo, hi, 41)
     scores = [score(z) for z in grid]
@@ -184,8 +186,8 @@ class PriorCompleter:
         if cfg.symmetry:
             m = p.copy()
             m[:, 2] = 2 * z0 - m[:, 2]
-            d, _ = tree.query(m, k=1)
-            mirrored = m[d > cover]
+            d, _ = tree.query(m, k=1, distance_upper_bound=cover)
+            mirrored = m[~np.isfinite(d)]
             generated.append(mirrored)
         if cfg.body:
             support = np.concatenate([p, mirrored])
@@ -200,22 +202,22 @@ class PriorCompleter:
             if above.any():
                 half = np.maximum(half, 0.9 * np.percentile(np.abs(support[above, 2] - z0), 98))
             top = np.maximum(top, base + 0.05)
-            sample = p if len(p) <= 3000 else p[np.random.default_rng(cfg.seed).choice(len(p), 3000, replace=False)]
+            sample = p if len(p) <= 1500 else p[np.random.default_rng(cfg.seed).choice(len(p), 1500, replace=False)]
             best = (np.inf, 4.0, 0.0)
             for e in _EXPONENTS:  # one-sided Chamfer: observation → body
                 for tau in _TUMBLEHOME:
-                    surf, _ = body_surface(centres, half, top, base, z0, e, tau, n_angle=64)
+                    surf, _ = body_surface(centres, half, top, base, z0, e, tau, n_angle=40)
                     d, _ = cKDTree(surf).query(sample, k=1)
                     score = float(np.mean(d))
                     if score < best[0]:
                         best = (score, e, tau)
             info.update(body_chamfer=best[0], exponent=best[1], tumblehome=best[2])
             body = _densify(centres, half, top, base, z0, best[1], best[2], spacing)
-            d, _ = tree.query(body, k=1)
-            body = body[d > cover]
+            d, _ = tree.query(body, k=1, distance_upper_bound=cover)
+            body = body[~np.isfinite(d)]
             if len(mirrored):
-                dm, _ = cKDTree(mirrored).query(body, k=1)
-                body = body[dm > cover]
+                dm, _ = cKDTree(mirrored).query(body, k=1, distance_upper_bound=cover)
+                body = body[~np.isfinite(dm)]
             generated.append(body)
         gen = np.concatenate(generated) if generated else np.zeros((0, 3))
         gen = _thin(gen, spacing)
