@@ -23,13 +23,14 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 from prefect.futures import as_completed
+from prefect.task_runners import ThreadPoolTaskRunner
 
 from tasks.outputs import write_outputs
 from tasks.stages import (
     complete_instance,
     fresh,
     load_scan,
-    normalize_instance,
+    normalize_instances,
     preprocess_scan,
     segment_scan,
     stage_key,
@@ -81,7 +82,13 @@ def complete_via_deployment(deployment: str, store: str, key: str, canon_key: st
     return key
 
 
-@flow(name="scan", log_prints=True)
+# One thread per core by default: in-process completions do not gain from more threads.
+# With fanout = "gpu-pool" the threads only wait on child runs: set ZVEC_WORKERS to at
+# least the number of GPUs so that every GPU gets work.
+WORKERS = int(os.environ.get("ZVEC_WORKERS") or os.cpu_count() or 2)
+
+
+@flow(name="scan", log_prints=True, task_runner=ThreadPoolTaskRunner(max_workers=WORKERS))
 def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None = None) -> dict:
     """Complete every parked vehicle of one scan; writes the run directory ``out``."""
     logger = get_run_logger()
@@ -99,10 +106,13 @@ def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None
     accepted = [i["id"] for i in st.get_json(seg_key, "instances.json")["instances"]
                 if i["status"] == "accepted"]
     logger.info("%d vehicles to complete", len(accepted))
-    canon = {}
-    for iid in accepted:
-        key = stage_key("normalize", conf["normalize"], scan_key, seg_key, str(iid))
-        canon[iid] = _run(normalize_instance, st, key, scan_key, seg_key, iid, conf["normalize"])[0]
+    canon = {iid: stage_key("normalize", conf["normalize"], scan_key, seg_key, str(iid))
+             for iid in accepted}
+    batch = stage_key("normalize", conf["normalize"], *canon.values())
+    state = normalize_instances.with_options(
+        refresh_cache=not (st.verify(batch) and all(st.verify(k) for k in canon.values()))
+    )(st.url, batch, scan_key, seg_key, canon, conf["normalize"], return_state=True)
+    canon = {int(k): v for k, v in state.result().items()}
 
     progress = create_progress_artifact(0.0, description="vehicles completed")
     vehicles, failed = {}, {}

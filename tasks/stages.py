@@ -135,21 +135,32 @@ def segment_scan(store_url: str, key: str, pre_key: str, config: dict, filter_co
 
 
 @task(name="normalize", cache_key_fn=_key)
-def normalize_instance(store_url: str, key: str, scan_key: str, seg_key: str, instance_id: int,
-                       config: dict) -> str:
+def normalize_instances(store_url: str, key: str, scan_key: str, seg_key: str,
+                        instance_keys: dict[int, str], config: dict) -> dict[int, str]:
+    """Canonical frame of every accepted vehicle (the scan is read once); each vehicle's
+    artifact has its own key, ``key`` is the batch's."""
+    import io
+
     from zvec_core.cloud import PointCloud
     from zvec_core.config import NormalizeConfig
 
     store = ArtifactStore(store_url)
     scan = store.get_cloud(scan_key)
-    with np.load(__import__("io").BytesIO(store.get_bytes(seg_key, "rows.npz"))) as z:
-        rows = z[f"i{instance_id}"]
-    canonical, transform = normalize_mod.normalize(scan.xyz[rows], NormalizeConfig.model_validate(config))
-    digest = hashlib.sha256(canonical.tobytes()).hexdigest()
-    store.put_cloud(key, PointCloud(canonical), extra={"transform.json": transform.model_dump_json().encode(),
-                                                       "rows.npy": array_bytes(rows)},
-                    meta={"points_sha256": digest, "instance_id": instance_id})
-    return key
+    cfg = NormalizeConfig.model_validate(config)
+    with np.load(io.BytesIO(store.get_bytes(seg_key, "rows.npz"))) as z:
+        rows_by_id = {iid: z[f"i{iid}"] for iid in instance_keys}
+    for iid, ikey in instance_keys.items():
+        if store.verify(ikey):
+            continue
+        rows = rows_by_id[iid]
+        canonical, transform = normalize_mod.normalize(scan.xyz[rows], cfg)
+        digest = hashlib.sha256(canonical.tobytes()).hexdigest()
+        store.put_cloud(ikey, PointCloud(canonical),
+                        extra={"transform.json": transform.model_dump_json().encode(),
+                               "rows.npy": array_bytes(rows)},
+                        meta={"points_sha256": digest, "instance_id": iid})
+    store.put(key, {"keys.json": json_bytes({str(k): v for k, v in instance_keys.items()})})
+    return instance_keys
 
 
 @task(name="complete", cache_key_fn=_key, retries=2, retry_delay_seconds=5)
