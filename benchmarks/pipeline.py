@@ -4,7 +4,7 @@
 
 Each size runs in its own process (peak RSS per size): a garage at the default scan
 density (the level grows with the point count), then the ``scan`` flow twice against a
-fresh store — the second run is all cache hits. Prefect's temporary server start-up is
+fresh store — the second run, into the same run directory, is all cache hits. Prefect's temporary server start-up is
 timed separately (a trivial flow before the first run). Targets: 10 M points end to end
 ≤ 90 s and ≤ 3 GB peak; rerun ≤ 10 % of the first run.
 """
@@ -49,7 +49,7 @@ def _one(n: int, tmp: Path) -> dict:
     m1 = scan_flow(str(scan), str(tmp / "run1"), None, str(tmp / "store"))
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    m2 = scan_flow(str(scan), str(tmp / "run2"), None, str(tmp / "store"))
+    m2 = scan_flow(str(scan), str(tmp / "run1"), None, str(tmp / "store"))  # rerun in place
     second = time.perf_counter() - t0
     st = m1["stages"]
     return {"points": m1["input"]["points"], "vehicles": m1["summary"]["completed"],

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +17,7 @@ from zvec_core.preprocess import PreprocessRecord
 from zvec_core.recompose import RestoredInstance, recompose
 from zvec_core.report import write_report
 from zvec_core.rundir import write_json
-from zvec_core.store import ArtifactStore
+from zvec_core.store import ArtifactStore, artifact_key
 
 from .stages import restore
 
@@ -45,6 +45,13 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
     store = ArtifactStore(store_url)
     out_p = Path(out)
     (out_p / "figures").mkdir(parents=True, exist_ok=True)
+    outputs_key = artifact_key("outputs", _OUTPUTS_VERSION, config, scan_key, pre_key, seg_key,
+                               *[f"{v['id']}:{v.get('done_key')}:{v.get('error')}" for v in vehicles])
+    reused = _reuse(out_p, outputs_key, vehicles)
+    if reused is not None:  # same inputs, files intact: only the cache fields change
+        write_json(out_p / "manifest.json", reused)
+        write_report(out_p, reused)
+        return reused
     scan = store.get_cloud(scan_key)
     record = PreprocessRecord.model_validate_json(store.get_bytes(pre_key, "record.json"))
     cleaned_rows = store.get_cloud(pre_key).index
@@ -121,4 +128,42 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
                           "figures": ["figures/bev.png", "figures/bev_instances.png"]}}
     write_json(out_p / "manifest.json", manifest)
     write_report(out_p, manifest)
+    files = {p.relative_to(out_p).as_posix(): _sha(p) for p in sorted(out_p.rglob("*"))
+             if p.is_file() and p.name not in _VOLATILE}
+    write_json(out_p / _STAMP, {"key": outputs_key, "files": files})
+    return manifest
+
+
+_STAMP = ".zvec-outputs.json"
+_VOLATILE = {"manifest.json", "report.html", _STAMP}
+_OUTPUTS_VERSION = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
+
+
+def _sha(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 22):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _reuse(out: Path, key: str, vehicles: list[dict]) -> dict | None:
+    """The previous manifest with fresh cache fields, if ``out`` holds this very run's
+    outputs and every file still matches its checksum; else None (write everything)."""
+    try:
+        stamp = json.loads((out / _STAMP).read_text())
+        manifest = json.loads((out / "manifest.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if stamp.get("key") != key:
+        return None
+    for rel, digest in stamp.get("files", {}).items():
+        p = out / rel
+        if not p.is_file() or _sha(p) != digest:
+            return None
+    cache = {v["id"]: v.get("cache") for v in vehicles}
+    for doc in manifest["instances"]:
+        if doc["status"] in ("completed", "failed") and doc["id"] in cache:
+            doc["cache"] = cache[doc["id"]]
+    manifest["summary"]["cache_hits"] = sum(d.get("cache") == "hit" for d in manifest["instances"])
     return manifest

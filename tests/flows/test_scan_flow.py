@@ -194,3 +194,21 @@ def test_zvec_run_command(garage, tmp_path, capsys):
     assert info.value.code in (0, None)
     assert "vehicles completed" in out and "report.html" in out
     assert (tmp_path / "run" / "report.html").is_file()
+
+
+def test_rerun_in_place_rewrites_only_the_manifest(garage, tmp_path):
+    from flows.scan import scan_flow
+
+    _, scan = garage
+    store, run = str(tmp_path / "store"), tmp_path / "run"
+    scan_flow(str(scan), str(run), None, store)
+    scene = run / "scene_completed.laz"
+    before = scene.stat().st_mtime_ns
+    m = scan_flow(str(scan), str(run), None, store)
+    assert scene.stat().st_mtime_ns == before  # verified by checksum, not rewritten
+    assert all(d["cache"] == "hit" for d in m["instances"] if d["status"] == "completed")
+    assert json.loads((run / "manifest.json").read_text())["summary"]["cache_hits"] == m["summary"]["completed"]
+    partial = next(run.glob("instances/*/partial.ply"))
+    partial.write_bytes(b"damaged")
+    scan_flow(str(scan), str(run), None, store)
+    assert read_cloud(partial).attributes["point_index"].size > 0  # damaged output rewritten
