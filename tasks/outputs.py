@@ -11,7 +11,7 @@ from prefect import task
 
 from zvec_core.cloud import PointCloud
 from zvec_core.figures import save_vehicle
-from zvec_core.io import FORMATS, format_of, write_cloud
+from zvec_core.io import write_cloud
 from zvec_core.metrics import chamfer, kl_occupancy, no_reference_metrics
 from zvec_core.preprocess import PreprocessRecord
 from zvec_core.recompose import RestoredInstance, recompose

@@ -22,7 +22,6 @@ from zvec_core import complete as complete_mod
 from zvec_core import instances as instances_mod
 from zvec_core import normalize as normalize_mod
 from zvec_core import preprocess as preprocess_mod
-from zvec_core import recompose as recompose_mod
 from zvec_core.store import ArtifactStore, array_bytes, artifact_key, json_bytes
 
 _VERSIONS: dict[str, str] = {}
@@ -39,25 +38,26 @@ def code_version(*modules) -> str:
     return _VERSIONS[names]
 
 
-STAGE_MODULES = {
-    "preprocess": (preprocess_mod,),
-    "segment": (instances_mod,),
-    "normalize": (normalize_mod,),
-    "complete": (complete_mod,),
-}
-
-
-def stage_key(stage: str, config: dict | None, *inputs: str) -> str:
-    mods = STAGE_MODULES.get(stage, ())
+def _stage_modules(stage: str) -> tuple:
+    """The zvec_core modules whose code a stage's artifacts depend on."""
+    if stage == "preprocess":
+        return (preprocess_mod,)
     if stage == "segment":
         from zvec_core import bev
         from zvec_core.segment import _classical, _sam3
 
-        mods = (instances_mod, bev, _classical, _sam3)
+        return (instances_mod, bev, _classical, _sam3)
+    if stage == "normalize":
+        return (normalize_mod,)
     if stage == "complete":
         from zvec_core.complete import _prior
 
-        mods = (complete_mod, _prior)
+        return (complete_mod, _prior)
+    return ()
+
+
+def stage_key(stage: str, config: dict | None, *inputs: str) -> str:
+    mods = _stage_modules(stage)
     return artifact_key(stage, code_version(*mods) if mods else "1", config, *inputs)
 
 
@@ -190,5 +190,3 @@ def restore(store: ArtifactStore, canon_key: str, done_key: str):
     gen = done.attributes["generated"].astype(bool)
     return rows, t.inverse(done.xyz[gen]), t, done
 
-
-recompose = recompose_mod.recompose

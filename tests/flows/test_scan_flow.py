@@ -7,7 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from zvec_core.io import read_cloud
@@ -62,27 +61,15 @@ def test_end_to_end_then_all_cached_and_identical(garage, tmp_path):
 
 def test_config_change_recomputes_that_stage_and_after(garage, tmp_path):
     from flows.scan import scan_flow
-    from tasks import stages
 
     _, scan = garage
     store = str(tmp_path / "store")
     scan_flow(str(scan), str(tmp_path / "a"), None, store)
-    calls = []
-    original = stages.segment_scan.fn
-
-    def spy(*args, **kwargs):
-        calls.append("segment")
-        return original(*args, **kwargs)
-
     # completer config changes: segmentation stays cached, every completion reruns
     m = scan_flow(str(scan), str(tmp_path / "b"), {"complete": {"prior": {"symmetry": False}}}, store)
     assert all(d["cache"] == "miss" for d in m["instances"] if d["status"] == "completed")
-    from zvec_core.store import ArtifactStore
-
-    st = ArtifactStore(store)
     seg_keys = [p.name for p in Path(store).glob("*/*") if (p / "instances.json").is_file()]
     assert len(seg_keys) == 1  # one segmentation artifact for both runs
-    del spy, calls, st
     # filter config changes: new segmentation artifact, completions for unchanged vehicles hit
     m = scan_flow(str(scan), str(tmp_path / "c"), {"filter": {"n_min": 301}}, store)
     seg_keys = [p.name for p in Path(store).glob("*/*") if (p / "instances.json").is_file()]

@@ -91,7 +91,7 @@ def test_filter_rejects_pillars_and_clutter_keeps_vans(segmented):
     from scipy import ndimage as ndi
 
     g, cleaned, rec, bev = segmented
-    labels, classes = g.label[cleaned.index], g.cls[cleaned.index]
+    classes = g.cls[cleaned.index]
     cfg = FilterConfig()
     verdicts = {}
     for name in ("pillar", "clutter"):  # each object = a connected blob of its pixels
@@ -115,7 +115,7 @@ def test_filter_rejects_pillars_and_clutter_keeps_vans(segmented):
     # and nothing the segmenter accepts is mostly pillar or clutter
     for i in lift_and_filter(cleaned.xyz, bev, get_segmenter().segment(bev), rec.ground):
         cls = np.bincount(classes[i.indices], minlength=8).argmax()
-        assert i.accepted == (cls == CLASSES["vehicle"]) or not i.accepted, i.stats
+        assert not i.accepted or cls == CLASSES["vehicle"], i.stats
 
 
 def test_filter_reasons_and_stats(rng):

@@ -116,7 +116,7 @@ class Sam3Segmenter:
     def _torch(self):
         try:
             import torch
-            from transformers import Sam3Model, Sam3Processor  # noqa: F401
+            from transformers import Sam3Model, Sam3Processor  # noqa: F401  (availability check)
         except ImportError as exc:
             raise ModelUnavailableError(
                 f"the sam3 segmenter needs transformers ≥ 5 with SAM 3 ({exc}); "
