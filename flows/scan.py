@@ -111,14 +111,15 @@ def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None
     batch = stage_key("normalize", conf["normalize"], *canon.values())
     state = normalize_instances.with_options(
         refresh_cache=not (st.verify(batch) and all(st.verify(k) for k in canon.values()))
-    )(st.url, batch, scan_key, seg_key, canon, conf["normalize"], return_state=True)
+    )(st.url, batch, scan_key, seg_key, canon, conf["normalize"], pre_key, return_state=True)
     canon = {int(k): v for k, v in state.result().items()}
 
     progress = create_progress_artifact(0.0, description="vehicles completed")
     vehicles, failed = {}, {}
     futures = {}
     for iid, ck in canon.items():
-        key = stage_key("complete", conf["complete"], st.meta(ck)["points_sha256"])
+        meta = st.meta(ck)  # the ground under the vehicle is an input of its completion
+        key = stage_key("complete", conf["complete"], meta["points_sha256"], repr(meta.get("ground_y")))
         vehicles[iid] = {"id": iid, "canon_key": ck, "done_key": None, "cache": "miss"}
         if cfg.fanout == "gpu-pool":
             hit = st.verify(key)

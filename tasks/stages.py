@@ -136,15 +136,20 @@ def segment_scan(store_url: str, key: str, pre_key: str, config: dict, filter_co
 
 @task(name="normalize", cache_key_fn=_key)
 def normalize_instances(store_url: str, key: str, scan_key: str, seg_key: str,
-                        instance_keys: dict[int, str], config: dict) -> dict[int, str]:
+                        instance_keys: dict[int, str], config: dict, pre_key: str | None = None,
+                        ) -> dict[int, str]:
     """Canonical frame of every accepted vehicle (the scan is read once); each vehicle's
-    artifact has its own key, ``key`` is the batch's."""
+    artifact has its own key, ``key`` is the batch's. With ``pre_key``, the ground plane
+    under each vehicle goes along in canonical coordinates (meta ``ground_y``)."""
     import io
 
     from zvec_core.cloud import PointCloud
     from zvec_core.config import NormalizeConfig
+    from zvec_core.preprocess import PreprocessRecord
 
     store = ArtifactStore(store_url)
+    ground = (PreprocessRecord.model_validate_json(store.get_bytes(pre_key, "record.json")).ground
+              if pre_key else None)
     scan = store.get_cloud(scan_key)
     cfg = NormalizeConfig.model_validate(config)
     with np.load(io.BytesIO(store.get_bytes(seg_key, "rows.npz"))) as z:
@@ -155,12 +160,22 @@ def normalize_instances(store_url: str, key: str, scan_key: str, seg_key: str,
         rows = rows_by_id[iid]
         canonical, transform = normalize_mod.normalize(scan.xyz[rows], cfg)
         digest = hashlib.sha256(canonical.tobytes()).hexdigest()
+        meta = {"points_sha256": digest, "instance_id": iid}
+        if ground is not None:
+            meta["ground_y"] = ground_under(scan.xyz[rows], ground, transform)
         store.put_cloud(ikey, PointCloud(canonical),
                         extra={"transform.json": transform.model_dump_json().encode(),
                                "rows.npy": array_bytes(rows)},
-                        meta={"points_sha256": digest, "instance_id": iid})
+                        meta=meta)
     store.put(key, {"keys.json": json_bytes({str(k): v for k, v in instance_keys.items()})})
     return instance_keys
+
+
+def ground_under(points: np.ndarray, ground, transform) -> float:
+    """Canonical y of the ground plane's point under the vehicle's centroid."""
+    c = points.mean(axis=0)
+    foot = c - ground.height(c[None])[0] * np.asarray(ground.normal)
+    return float(transform.forward(foot[None])[0, 1])
 
 
 @task(name="complete", cache_key_fn=_key, retries=2, retry_delay_seconds=5)
@@ -171,8 +186,9 @@ def complete_instance(store_url: str, key: str, canon_key: str, config: dict) ->
 
     store = ArtifactStore(store_url)
     canonical = store.get_cloud(canon_key).xyz
+    ground = store.meta(canon_key).get("ground_y")
     t0 = time.perf_counter()
-    done = complete_mod.get_completer(CompleteConfig.model_validate(config)).complete(canonical)
+    done = complete_mod.get_completer(CompleteConfig.model_validate(config)).complete(canonical, ground=ground)
     seconds = time.perf_counter() - t0
     cloud = PointCloud(done.points, attributes={"generated": done.generated.astype(np.uint8)})
     store.put_cloud(key, cloud, extra={"info.json": json_bytes(done.info)},

@@ -188,13 +188,13 @@ class PriorConfig(_Stage):
     symmetry: bool = Field(True, description="mirror observed points about the estimated symmetry plane")
     body: bool = Field(True, description="fit a parametric body and sample its unobserved surface")
     symmetry_max_residual: float = Field(
-        0.03, gt=0, description="canonical units; accept a symmetry plane whose mirrored points lie this close"
+        0.01, gt=0, description="canonical units; accept a symmetry plane whose mirrored points lie this close"
     )
     coverage_radius: float = Field(
-        0.02, gt=0, description="canonical units; a surface point within this of the observed is observed"
+        0.008, gt=0, description="canonical units; a surface point within this of the observed is observed"
     )
     density_k: int = Field(8, ge=2, description="neighbours for the observed spacing (generated density matches it)")
-    max_points: int = Field(20000, ge=100, description="cap on generated points per vehicle")
+    max_points: int = Field(100000, ge=100, description="cap on generated points per vehicle")
     target_points: int = Field(
         16384, ge=100, description="generated points are never sparser than a surface of this many (GenPC: 16 384)"
     )

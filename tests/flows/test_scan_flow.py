@@ -88,13 +88,13 @@ def test_failed_vehicle_fails_alone_and_rerun_redoes_only_it(garage, tmp_path, m
     original = _prior.PriorCompleter.complete
     seen, doomed = [], []
 
-    def flaky(self, partial):  # one vehicle (the first one asked) always fails
+    def flaky(self, partial, ground=None):  # one vehicle (the first one asked) always fails
         seen.append(len(partial))
         if not doomed:
             doomed.append(len(partial))
         if len(partial) == doomed[0]:
             raise RuntimeError("injected failure")
-        return original(self, partial)
+        return original(self, partial, ground)
 
     monkeypatch.setattr(_prior.PriorCompleter, "complete", flaky)
     monkeypatch.setattr(flows.scan, "complete_instance",

@@ -31,9 +31,13 @@ class Completion:
 
 
 class Completer(Protocol):
+    """``complete(partial, ground=None)``: ``ground`` is the canonical y of the ground
+    plane under the vehicle when known (the pipeline knows it from preprocessing); a
+    completer estimates it otherwise."""
+
     name: str
 
-    def complete(self, partial: np.ndarray) -> Completion:
+    def complete(self, partial: np.ndarray, ground: float | None = None) -> Completion:
         ...
 
 
@@ -42,7 +46,7 @@ class IdentityCompleter:
 
     name = "none"
 
-    def complete(self, partial: np.ndarray) -> Completion:
+    def complete(self, partial: np.ndarray, ground: float | None = None) -> Completion:
         partial = np.asarray(partial, dtype=np.float64)
         return Completion(partial.copy(), np.zeros(len(partial), bool), {})
 

@@ -35,6 +35,7 @@ from scipy.spatial import cKDTree
 
 from ..config import PriorConfig
 from . import Completion
+from ._body import fit_body
 
 _EXPONENTS = (2.5, 3.0, 4.0, 5.0, 6.0, 8.0)
 _TUMBLEHOME = (0.0, 0.1, 0.2, 0.3)
@@ -61,8 +62,8 @@ def symmetry_plane(points: np.ndarray, *, quantile: float = 30.0, margin: float 
     """
     n = len(points)
     rng = np.random.default_rng(1)
-    tree = cKDTree(points if n <= 20000 else points[rng.choice(n, 20000, replace=False)])
-    sample = points if n <= 2000 else points[rng.choice(n, 2000, replace=False)]
+    tree = cKDTree(points if n <= 10000 else points[rng.choice(n, 10000, replace=False)])
+    sample = points if n <= 1000 else points[rng.choice(n, 1000, replace=False)]
     lo, hi = points[:, 2].min(), points[:, 2].max()
     cap = 0.1  # distances beyond are "no counterpart" (and stop the search early)
 
@@ -161,7 +162,7 @@ class PriorCompleter:
     def __init__(self, config: PriorConfig | None = None):
         self.config = config or PriorConfig()
 
-    def complete(self, partial: np.ndarray) -> Completion:
+    def complete(self, partial: np.ndarray, ground: float | None = None) -> Completion:
         cfg = self.config
         t0 = time.perf_counter()
         p = np.asarray(partial, dtype=np.float64)
@@ -174,51 +175,41 @@ class PriorCompleter:
         # what lies within ``coverage_radius`` of its points, so the completion of a 1 %
         # subsample looks like the completion of the whole
         spacing = min(observed, math.sqrt(_SURFACE_AREA / cfg.target_points))
+        # ... and never denser than ``max_points`` over the whole surface (a cap applied
+        # afterwards would thin them at random, leaving holes)
+        spacing = max(spacing, math.sqrt(_SURFACE_AREA / cfg.max_points))
         cover = cfg.coverage_radius if observed > 1.5 * spacing else max(cfg.coverage_radius, 1.5 * spacing)
         tree = cKDTree(p)
         z0, residual = symmetry_plane(p)
-        if residual > cfg.symmetry_max_residual:
+        symmetric = residual <= cfg.symmetry_max_residual
+        if not symmetric:
             z0 = _width_prior_plane(p)
             info["symmetry"] = "fallback: width prior from the seen side"
+        body = None
+        if cfg.body:
+            # a clean mirror image (residual ≤ 0.5 % of the length) pins the plane; a
+            # rougher one only guides the body, whose two sides then place it
+            body, fit = fit_body(p, z0, symmetric, ground=ground, seed=cfg.seed,
+                                 z0_weight=5.0 * min(1.0, (0.005 / max(residual, 1e-9)) ** 2))
+            info.update(fit)
+            z0 = body.z0
         info.update(z0=z0, symmetry_residual=residual, spacing=spacing, observed_spacing=observed)
         generated = []
         mirrored = np.zeros((0, 3))
         if cfg.symmetry:
-            m = p.copy()
+            m = _thin(p, spacing)  # one mirrored point per generated-spacing voxel
             m[:, 2] = 2 * z0 - m[:, 2]
             d, _ = tree.query(m, k=1, distance_upper_bound=cover)
             mirrored = m[~np.isfinite(d)]
             generated.append(mirrored)
-        if cfg.body:
-            support = np.concatenate([p, mirrored])
-            base = float(np.percentile(p[:, 1], 1)) + 0.03  # underbody just above the wheels' bottom
-            # stations of ~2.5 % of the length, but with ≥ ~20 points each (sparse inputs)
-            n_st = int(np.clip(min((support[:, 0].max() - support[:, 0].min()) / 0.025,
-                                   len(support) / 20), 4, 64))
-            centres, half, top = _stations(support, z0, base + 0.02, n_st)
-            # a body is about as wide along its length as its widest part: a station that
-            # saw few side points must not make it narrow
-            above = support[:, 1] > base + 0.02
-            if above.any():
-                half = np.maximum(half, 0.9 * np.percentile(np.abs(support[above, 2] - z0), 98))
-            top = np.maximum(top, base + 0.05)
-            sample = p if len(p) <= 1500 else p[np.random.default_rng(cfg.seed).choice(len(p), 1500, replace=False)]
-            best = (np.inf, 4.0, 0.0)
-            for e in _EXPONENTS:  # one-sided Chamfer: observation → body
-                for tau in _TUMBLEHOME:
-                    surf, _ = body_surface(centres, half, top, base, z0, e, tau, n_angle=40)
-                    d, _ = cKDTree(surf).query(sample, k=1)
-                    score = float(np.mean(d))
-                    if score < best[0]:
-                        best = (score, e, tau)
-            info.update(body_chamfer=best[0], exponent=best[1], tumblehome=best[2])
-            body = _densify(centres, half, top, base, z0, best[1], best[2], spacing)
-            d, _ = tree.query(body, k=1, distance_upper_bound=cover)
-            body = body[~np.isfinite(d)]
-            if len(mirrored):
-                dm, _ = cKDTree(mirrored).query(body, k=1, distance_upper_bound=cover)
-                body = body[~np.isfinite(dm)]
-            generated.append(body)
+        if body is not None:
+            surf = body.sample(spacing)
+            d, _ = tree.query(surf, k=1, distance_upper_bound=cover)
+            surf = surf[~np.isfinite(d)]
+            if len(mirrored) and len(surf):
+                dm, _ = cKDTree(mirrored).query(surf, k=1, distance_upper_bound=cover)
+                surf = surf[~np.isfinite(dm)]
+            generated.append(surf)
         gen = np.concatenate(generated) if generated else np.zeros((0, 3))
         gen = _thin(gen, spacing)
         if len(gen) > cfg.max_points:

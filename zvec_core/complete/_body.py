@@ -1,0 +1,427 @@
+"""A parametric vehicle body, fitted to a partial observation by robust least squares.
+
+Frame: the completer's canonical frame (X along the vehicle, Y up, Z across it), body
+symmetric about the plane z = z₀. Every car, van and pickup shares this first-order shape:
+
+* a **loft** along X of super-elliptic cross-sections ``|Δz/a|ⁿ + |Δy/b|ⁿ = 1`` between
+  the body's underside and its **roof line** ``top(u)`` (``K`` knots along the length
+  u ∈ [0, 1], piecewise linear: hood, windscreen, cabin, rear window, trunk or bed — the
+  profile is free, so sedans, hatchbacks, SUVs, vans and pickups are all in the family);
+* a half-width ``W`` narrowed above the belt line (tumblehome τ, the greenhouse is
+  narrower than the body) and towards the bumpers (taper);
+* an underside at a ground clearance that rises towards the ends (approach and
+  departure angles), flat **end caps** (bumpers), and four **wheels** standing out of
+  their arches — wheelbase ≈ 0.6 × length and wheel radius ≈ 0.21 × height (typical of
+  European cars, e.g. VW Golf 2.63 m / 4.28 m, BMW 3 Series 2.85 m / 4.71 m), placed where
+  the observation shows wheels.
+
+The distance of a point to the body is approximated in closed form: along the ray from
+the cross-section's centre, ``r (1 − 1/ρ)`` with ρ the super-ellipse's homogeneous
+radius, and the axial distance to the end caps. Shape parameters are fitted with
+:func:`scipy.optimize.least_squares` (soft-L1 loss: wheels, mirrors and noise are
+outliers to the body), with first-difference smoothing of the roof line and weak priors
+for what the view cannot constrain (the width of a vehicle seen from one side).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.optimize import least_squares
+
+K = 28  # roof-line knots (≈ 18 cm apart on a 5 m vehicle)
+WHEELBASE = 0.60  # wheelbase / length
+WHEEL_RADIUS = 0.21  # wheel radius / height
+WHEEL_WIDTH = 0.24  # tyre width / half-width
+HEIGHT_PER_WIDTH = 0.86  # height / width (0.8 sedan … 0.97 van)
+LENGTH_PER_WIDTH = 2.55  # length / width of a typical car (2.4 hatchback … 2.85 pickup)
+END_ZONE = 0.7  # |2u − 1| beyond which the ends taper and the underside rises
+
+
+@dataclass(frozen=True)
+class Body:
+    x_r: float  # rear end (canonical x)
+    x_f: float  # front end
+    z0: float  # symmetry plane
+    ground: float  # y of the ground (bottom of the wheels)
+    half: float  # half-width W
+    taper: float  # relative narrowing at the very ends
+    clearance: float  # underside above the ground
+    rise: float  # extra underside height at the very ends
+    exponent: float  # super-ellipse exponent n (2 round … 10 boxy)
+    tumblehome: float  # relative narrowing at the roof
+    belt: float  # belt line, share of the height above the ground
+    tops: tuple  # roof line at K knots (y)
+    wheel_x: tuple = ()  # wheel centres along x (rear, front)
+    caps: tuple = (True, True)  # sample the (rear, front) end cap: False where never seen
+
+    # --- profiles ---------------------------------------------------------------
+    @property
+    def length(self) -> float:
+        return self.x_f - self.x_r
+
+    @property
+    def height(self) -> float:
+        return max(self.tops) - self.ground
+
+    @property
+    def wheel_radius(self) -> float:
+        return WHEEL_RADIUS * self.height
+
+    def u(self, x):
+        return np.clip((x - self.x_r) / max(self.length, 1e-6), 0.0, 1.0)
+
+    def _end(self, u):
+        return np.clip((np.abs(2 * u - 1) - END_ZONE) / (1 - END_ZONE), 0.0, 1.0)
+
+    def top(self, u):
+        return np.interp(u, np.linspace(0, 1, len(self.tops)), self.tops)
+
+    def bottom(self, u):
+        return self.ground + self.clearance + self.rise * self._end(u) ** 2
+
+    def half_width(self, u):
+        return self.half * (1 - self.taper * self._end(u) ** 3)
+
+    def _section(self, x, y):
+        """Centre height, vertical and (tumblehome-narrowed) horizontal semi-axes."""
+        u = self.u(x)
+        top = self.top(u)
+        bot = np.minimum(self.bottom(u), top - 1e-3)
+        yc, b = (top + bot) / 2, (top - bot) / 2
+        belt = self.ground + self.belt * self.height
+        narrowing = np.clip((y - belt) / max(self.height + self.ground - belt, 1e-6), 0.0, 1.0)
+        a = self.half_width(u) * (1 - self.tumblehome * narrowing)
+        return yc, b, np.maximum(a, 1e-4)
+
+    def _rho(self, p):
+        """Homogeneous section radius ρ (1 on the skin) and the radial distance r."""
+        yc, b, a = self._section(p[:, 0], p[:, 1])
+        dz = np.abs(p[:, 2] - self.z0)
+        dy = p[:, 1] - yc
+        n = self.exponent
+        r = np.hypot(dz, dy)
+        rho = ((dz / a) ** n + (np.abs(dy) / b) ** n) ** (1 / n)
+        return rho, r
+
+    def top_slope(self, x):
+        """d top / d x (per roof-line interval)."""
+        k = len(self.tops)
+        slopes = np.diff(self.tops) / max(self.length / (k - 1), 1e-9)
+        i = np.clip((self.u(x) * (k - 1)).astype(np.int64), 0, k - 2)
+        return slopes[i]
+
+    def _section_distance(self, p: np.ndarray) -> np.ndarray:
+        """Distance to the skin within the cross-section at each point's own x (radial,
+        < 0 inside), and axial distance past the ends."""
+        rho, r = self._rho(p)
+        s = r * (1 - 1 / np.maximum(rho, 1e-9))
+        past = np.maximum.reduce([p[:, 0] - self.x_f, self.x_r - p[:, 0], np.zeros(len(p))])
+        side = np.hypot(s, past)
+        cap = np.hypot(np.minimum(np.abs(p[:, 0] - self.x_f), np.abs(p[:, 0] - self.x_r)),
+                       np.maximum(s, 0))
+        return np.minimum(side, cap)
+
+    def distance(self, p: np.ndarray, offsets=(-0.03, -0.012, 0.0, 0.012, 0.03)) -> np.ndarray:
+        """Approximate unsigned distance of points (N, 3) to the body's surface.
+
+        Within one cross-section the distance misses the surface where the roof line
+        slopes (bonnet, windscreen, rear window: the skin is nearer along x than in the
+        section); the minimum over nearby sections, ``hypot(in-section distance, Δx)``,
+        catches it (each term is the length of a path to a point on the skin)."""
+        best = None
+        for dx in offsets:
+            q = p if dx == 0 else p + np.array([dx, 0.0, 0.0])
+            d = np.hypot(self._section_distance(q), dx)
+            best = d if best is None else np.minimum(best, d)
+        return best
+
+    def inside(self, p: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        rho, r = self._rho(p)
+        return (rho < 1 - margin / np.maximum(r, 1e-9)) & (p[:, 0] > self.x_r + margin) & (p[:, 0] < self.x_f - margin)
+
+    # --- wheels ---------------------------------------------------------------------
+    def wheels(self):
+        """(centre (3,), outer z, inner z) per wheel: two axles × two sides."""
+        r = self.wheel_radius
+        xs = self.wheel_x or (self.x_r + self.length * (1 - WHEELBASE) / 2,
+                              self.x_f - self.length * (1 - WHEELBASE) / 2)
+        out = []
+        for x in xs:
+            for side in (-1.0, 1.0):
+                outer = self.z0 + side * self.half * 1.01
+                inner = outer - side * WHEEL_WIDTH * self.half
+                out.append((np.array([x, self.ground + r, (outer + inner) / 2]), outer, inner))
+        return out
+
+    def in_wheels(self, p: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        r = self.wheel_radius
+        m = np.zeros(len(p), bool)
+        for c, outer, inner in self.wheels():
+            lo, hi = min(outer, inner), max(outer, inner)
+            m |= ((np.hypot(p[:, 0] - c[0], p[:, 1] - c[1]) < r - margin)
+                  & (p[:, 2] > lo + margin) & (p[:, 2] < hi - margin))
+        return m
+
+    # --- sampling ---------------------------------------------------------------
+    def sample(self, spacing: float) -> np.ndarray:
+        """Points on the visible outer surface (no underside), about ``spacing`` apart."""
+        spacing = max(spacing, 1e-4)
+        n_x = int(np.clip(self.length / spacing, 8, 2000))
+        xs = np.linspace(self.x_r, self.x_f, n_x)
+        u = self.u(xs)
+        top = self.top(u)
+        bot = np.minimum(self.bottom(u), top - 1e-3)
+        yc, b = (top + bot) / 2, (top - bot) / 2
+        perim = float(np.max(4 * b + 4 * self.half_width(u)))
+        n_a = int(np.clip(2 * perim / spacing, 32, 4000))  # ×2: super-ellipse arcs are uneven
+        t = np.linspace(0, 2 * np.pi, n_a, endpoint=False)
+        ct, st = np.cos(t), np.sin(t)
+        n = self.exponent
+        ez = np.sign(ct) * np.abs(ct) ** (2 / n)
+        ey = np.sign(st) * np.abs(st) ** (2 / n)
+        # outward normal of the section ∝ (sign·|ez|^(n−1)/a, sign·|ey|^(n−1)/b): drop
+        # the underside, whose normals point down (it is hidden and not in the truth)
+        y = yc[:, None] + b[:, None] * ey[None]
+        _, _, a = self._section(np.broadcast_to(xs[:, None], y.shape).ravel(), y.ravel())
+        a = a.reshape(y.shape)
+        z = self.z0 + a * ez[None]
+        ny = np.sign(ey) * np.abs(ey) ** (n - 1) / b[:, None]
+        nz = np.sign(ez) * np.abs(ez) ** (n - 1) / a
+        down = ny / np.maximum(np.hypot(ny, nz), 1e-12) < -0.9
+        x = np.broadcast_to(xs[:, None], y.shape)
+        skin = np.stack([x, y, z], -1)[~down]
+        caps = [self._cap(x_end, spacing) for x_end, on in zip((self.x_r, self.x_f), self.caps) if on]
+        pts = np.concatenate([skin, *caps])
+        pts = pts[~self.in_wheels(pts, margin=0.2 * spacing)]
+        return np.concatenate([pts, self._wheel_points(spacing)])
+
+    def _cap(self, x_end: float, spacing: float) -> np.ndarray:
+        u = self.u(np.array([x_end]))
+        top, bot = float(self.top(u)[0]), float(min(self.bottom(u)[0], self.top(u)[0] - 1e-3))
+        w = float(self.half_width(u)[0])
+        ys = np.arange(bot, top, spacing)
+        zs = np.arange(self.z0 - w, self.z0 + w, spacing)
+        yy, zz = np.meshgrid(ys, zs, indexing="ij")
+        p = np.stack([np.full(yy.size, x_end), yy.ravel(), zz.ravel()], 1)
+        rho, _ = self._rho(p)
+        return p[rho <= 1]
+
+    def _wheel_points(self, spacing: float) -> np.ndarray:
+        r = self.wheel_radius
+        out = []
+        for c, outer, inner in self.wheels():
+            n_a = int(np.clip(2 * np.pi * r / spacing, 12, 2000))
+            a = np.linspace(0, 2 * np.pi, n_a, endpoint=False)
+            zs = np.linspace(inner, outer, max(int(abs(outer - inner) / spacing), 2))
+            aa, zz = np.meshgrid(a, zs, indexing="ij")
+            tread = np.stack([c[0] + r * np.cos(aa.ravel()), c[1] + r * np.sin(aa.ravel()), zz.ravel()], 1)
+            tread = tread[np.sin(aa.ravel()) > -0.9]  # the contact patch faces the ground
+            rr = np.arange(spacing / 2, r, spacing)
+            disc = []
+            for ri in rr:  # rings of the two faces (≤ r / spacing rings, not points)
+                k = max(int(2 * np.pi * ri / spacing), 6)
+                aj = np.linspace(0, 2 * np.pi, k, endpoint=False)
+                disc.append(np.stack([c[0] + ri * np.cos(aj), c[1] + ri * np.sin(aj)], 1))
+            disc = np.concatenate(disc) if disc else np.zeros((0, 2))
+            faces = [np.c_[disc, np.full(len(disc), zf)] for zf in (outer, inner)]
+            out.append(np.concatenate([tread, *faces]))
+        pts = np.concatenate(out)
+        return pts[~self.inside(pts)]
+
+
+# --- fitting -------------------------------------------------------------------------
+_NAMES = ("x_r", "x_f", "z0", "half", "taper", "clearance", "rise", "exponent", "tumblehome", "belt")
+
+
+def _pack(body: Body) -> np.ndarray:
+    return np.array([getattr(body, k) for k in _NAMES] + list(body.tops))
+
+
+def _unpack(v: np.ndarray, template: Body) -> Body:
+    return replace(template, **{k: float(v[i]) for i, k in enumerate(_NAMES)},
+                   tops=tuple(float(t) for t in v[len(_NAMES):]))
+
+
+def end_seen(points: np.ndarray, ground: float, height: float, end: int, depth: float = 0.03) -> bool:
+    """Whether an end face was observed: its extreme slice holds a share of the points,
+    reaches down to bumper height and spans a fifth of the height (bumper to bonnet; a
+    roof or bonnet edge cut off by occlusion does not)."""
+    x = points[:, 0]
+    sel = x > x.max() - depth if end > 0 else x < x.min() + depth
+    y = points[sel, 1]
+    return bool(len(y) >= max(20, 0.002 * len(points)) and np.percentile(y, 5) < ground + 0.4 * height
+                and np.ptp(np.percentile(y, [5, 95])) > 0.2 * height)
+
+
+def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | None = None,
+             z0_weight: float = 5.0, seed: int = 0, max_points: int = 1200) -> tuple[Body, dict]:
+    """Fit a :class:`Body` to canonical points (N, 3) with symmetry plane estimate z0.
+
+    ``symmetric``: z0 comes from mirror evidence (held near it with ``z0_weight``);
+    otherwise it is a guess from a width prior and the fit may move it. ``ground``: the
+    canonical y of the ground when known.
+    """
+    rng = np.random.default_rng(seed)
+    p = points if len(points) <= max_points else points[rng.choice(len(points), max_points, replace=False)]
+    roof = float(np.percentile(points[:, 1], 99.5))
+    lowest = float(np.percentile(points[:, 1], 0.5))
+    x_lo, x_hi = float(points[:, 0].min()), float(points[:, 0].max())
+    above = points[:, 1] > lowest + 0.35 * (roof - lowest)
+    dz = np.abs(points[above, 2] - z0) if above.any() else np.abs(points[:, 2] - z0)
+    half = float(np.percentile(dz, 99))
+    if not symmetric:
+        half = max(half, (x_hi - x_lo) / (2 * LENGTH_PER_WIDTH))
+    if ground is None:
+        # a view from above never reaches the ground: a vehicle is about as high as
+        # 0.86 × its width (0.8 sedan … 0.97 van); a view that saw less was cut off
+        ground = lowest if roof - lowest > 0.7 * 2 * half else roof - HEIGHT_PER_WIDTH * 2 * half
+    height = roof - ground
+    if not symmetric:  # one side seen: the width is a prior from length and height
+        half = max(half, 0.25 * ((x_hi - x_lo) / LENGTH_PER_WIDTH + height / HEIGHT_PER_WIDTH))
+    # unseen ends: extend to a typical length for the width (the missing end is hidden)
+    seen = {e: end_seen(points, ground, height, e) for e in (-1, 1)}
+    length = max(x_hi - x_lo, 2 * half * LENGTH_PER_WIDTH)
+    extra = length - (x_hi - x_lo)
+    x_r, x_f = x_lo, x_hi
+    if extra > 0 and not (seen[-1] and seen[1]):
+        if seen[1]:
+            x_r -= extra
+        elif seen[-1]:
+            x_f += extra
+        else:
+            x_r, x_f = x_r - extra / 2, x_f + extra / 2
+    knots = np.linspace(x_r, x_f, K)
+    tops = np.full(K, np.nan)
+    step = (x_f - x_r) / (K - 1)
+    order = np.argsort(points[:, 0])
+    xs = points[order, 0]
+    central = np.zeros(K, bool)  # the roof's middle seen at this knot
+    for i, xk in enumerate(knots):  # K knots, each a slice of the sorted points
+        a, b = np.searchsorted(xs, [xk - step / 2, xk + step / 2])
+        if b - a >= 5:
+            sl = points[order[a:b]]
+            tops[i] = np.percentile(sl[:, 1], 98)
+            central[i] = np.count_nonzero(np.abs(sl[:, 2] - z0) < 0.5 * half) >= 5
+    ok = np.isfinite(tops)
+    measured = ok.copy()
+    tops = np.interp(knots, knots[ok], tops[ok]) if ok.any() else np.full(K, ground + height)
+    prior_tops, prior_mask = _far_end_prior(tops, central, measured, ground, height, seen)
+    tops = np.where(prior_mask, prior_tops, tops)
+    body = Body(x_r=x_r, x_f=x_f, z0=z0, ground=ground, half=half, taper=0.1,
+                clearance=0.12 * height, rise=0.08 * height, exponent=5.0, tumblehome=0.15,
+                belt=0.6, tops=tuple(tops))
+
+    free_r, free_f = seen[-1] or extra <= 0, seen[1] or extra <= 0
+    v0 = _pack(body)
+    # ground clearance of cars is 0.10–0.13 × their height (0.13–0.25 m); wheel points
+    # would pull the sills down to the ground, so it stays near that
+    lo = np.r_[x_r - 0.05, x_f - 0.05, z0 - 0.1, 0.5 * half, 0.0, 0.105 * height, 0.0, 2.0, 0.0, 0.35,
+               np.full(K, ground + 0.15 * height)]
+    # nothing of the vehicle is much higher than its highest observed point
+    hi = np.r_[x_r + 0.05, x_f + 0.05, z0 + 0.1, 1.5 * half + 1e-3, 0.3, 0.135 * height, 0.2 * height,
+               12.0, 0.45, 0.85, np.full(K, ground + 1.03 * height)]
+    if not free_r:
+        lo[0], hi[0] = x_r - 1e-9, x_r + 1e-9
+    if not free_f:
+        lo[1], hi[1] = x_f - 1e-9, x_f + 1e-9
+    v0 = np.clip(v0, lo + 1e-9, hi - 1e-9)
+    sqrt_n = math.sqrt(len(p))
+    # width from the length and from the height (mean of the two typical ratios)
+    prior_half = 0.25 * ((x_f - x_r) / LENGTH_PER_WIDTH + height / HEIGHT_PER_WIDTH)
+    f_scale = 0.004
+
+    def residuals(v):
+        b = _unpack(v, body)
+        d = b.distance(p)
+        # soft-L1 on the data only (wheels, mirrors, noise are outliers to the body); the
+        # priors stay quadratic: r = √(2 f² (√(1 + (d/f)²) − 1)), r² the soft-L1 cost
+        d = f_scale * np.sqrt(2 * (np.sqrt(1 + (d / f_scale) ** 2) - 1))
+        smooth = 0.05 * sqrt_n * np.diff(v[len(_NAMES):])
+        profile = 0.3 * sqrt_n * (v[len(_NAMES):] - prior_tops)[prior_mask]
+        pri = [(0.5 if symmetric else 0.05) * sqrt_n * f_scale * (b.half - prior_half) / max(prior_half, 1e-6),
+               (z0_weight if symmetric else 0.0) * sqrt_n * (b.z0 - z0)]
+        return np.r_[d, smooth, pri, profile]
+
+    res = least_squares(residuals, v0, bounds=(lo, hi), max_nfev=60,
+                        jac_sparsity=_sparsity(p[:, 0], knots, len(_NAMES), prior_mask), tr_solver="lsmr", x_scale="jac", diff_step=1e-3)
+    fitted = _unpack(res.x, body)
+    # an end never seen stays open: its length is a guess, a wrong cap costs more than none
+    fitted = replace(fitted, wheel_x=_wheel_positions(points, fitted), caps=(seen[-1], seen[1]))
+    d = fitted.distance(p)
+    return fitted, {"body_residual_median": float(np.median(d)), "ends_seen": [seen[-1], seen[1]],
+                    "fit_evaluations": int(res.nfev), "exponent": fitted.exponent,
+                    "tumblehome": fitted.tumblehome, "half_width": fitted.half,
+                    "length": fitted.length}
+
+
+def _sparsity(x: np.ndarray, knots: np.ndarray, n_globals: int, prior_mask: np.ndarray):
+    """Which residual depends on which parameter: the shape parameters touch every point,
+    a roof-line knot only the points within two knot intervals of it (finite differences
+    then perturb knots three at a time instead of one by one)."""
+    from scipy.sparse import lil_matrix
+
+    k = len(knots)
+    n = len(x)
+    extra = np.flatnonzero(prior_mask)
+    m = lil_matrix((n + (k - 1) + 2 + len(extra), n_globals + k), dtype=np.int8)
+    m[:, :n_globals] = 1
+    step = knots[1] - knots[0]
+    for j in range(k):  # K knots
+        rows = np.flatnonzero(np.abs(x - knots[j]) < 2 * step + 0.05)
+        m[rows, n_globals + j] = 1
+    for j in range(k - 1):
+        m[n + j, n_globals + j] = m[n + j, n_globals + j + 1] = 1
+    for i, j in enumerate(extra):
+        m[n + k + 1 + i, n_globals + j] = 1
+    return m.tocsr()
+
+
+def _far_end_prior(tops: np.ndarray, central: np.ndarray, measured: np.ndarray, ground: float,
+                   height: float, seen: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Roof line for the knots of an end whose roof was never seen.
+
+    When the seen end is tall (≥ 0.85 of the height: the upright rear of a van, SUV or
+    hatchback), the hidden end is a front: a bonnet at 0.62 of the height over the last
+    18 % of the length and a windscreen rising over the next 14 % (typical proportions of
+    cars: bonnet 0.55–0.66 of the height over 16–22 % of the length). Otherwise nothing
+    is assumed and the seen roof line carries on. Where a knot's slice was measured (the
+    bonnet's or the wings' edges), its measured top is a lower bound. Returns (prior
+    heights, which knots)."""
+    k = len(tops)
+    mask = np.zeros(k, bool)
+    prior = tops.copy()
+    if central.sum() < 3:
+        return prior, mask
+    first, last = int(np.argmax(central)), int(k - 1 - np.argmax(central[::-1]))
+    roof = float(np.max(tops[central]))
+    u = np.linspace(0, 1, k)
+    idx = np.flatnonzero(central)
+    for hidden, dist in ((1, 1 - u), (-1, u)):
+        # the hidden end is at +x (index k−1) when the roof is seen only towards −x
+        run = np.arange(last + 1, k) if hidden > 0 else np.arange(0, first)
+        if len(run) < 2 or seen[hidden]:
+            continue
+        seen_end_top = float(np.max(tops[idx[:3]] if hidden > 0 else tops[idx[-3:]]))
+        if seen_end_top < ground + 0.85 * height:
+            continue
+        bonnet = ground + 0.62 * height
+        shape = np.where(dist < 0.18, bonnet,
+                         np.where(dist < 0.32, bonnet + (roof - bonnet) * (dist - 0.18) / 0.14, roof))
+        shape = np.where(measured, np.maximum(shape, tops), shape)
+        prior[run] = shape[run]
+        mask[run] = True
+    return prior, mask
+
+
+def _wheel_positions(points: np.ndarray, body: Body) -> tuple:
+    """Wheel centres along x: near the prior wheelbase, where the low points are."""
+    r = body.wheel_radius
+    low = points[points[:, 1] < body.ground + 0.6 * r]
+    out = []
+    for x in (body.x_r + body.length * (1 - WHEELBASE) / 2, body.x_f - body.length * (1 - WHEELBASE) / 2):
+        near = low[np.abs(low[:, 0] - x) < 1.2 * r, 0]
+        out.append(float(np.median(near)) if len(near) >= 20 and np.ptp(near) > r else x)
+    return tuple(out)
