@@ -476,6 +476,9 @@ def complete(
     up: str = typer.Option("z", help="Up axis of the input: z (scans) or y."),
     completer: str = typer.Option("prior", help="prior (default) or none."),
     canonical: Optional[Path] = typer.Option(None, help="Also write the canonical completed cloud here."),
+    ground: Optional[float] = typer.Option(
+        None, help="Height of the ground under the vehicle on the up axis, in the file's (world) "
+        "coordinates. Estimated from the points when left out (a view from above never sees it)."),
 ) -> None:
     """Complete one vehicle: normalise, complete, restore to the input frame.
 
@@ -496,7 +499,13 @@ def complete(
     cloud = read_cloud(partial)
     t0 = time.perf_counter()
     canon, t = normalize(cloud.xyz, NormalizeConfig(input_frame=f"{up}_up"))
-    done = impl.complete(canon)
+    ground_y = None
+    if ground is not None:  # the point of the ground under the centroid, in canonical y
+        axis = 2 if up == "z" else 1
+        foot = cloud.xyz.mean(axis=0)
+        foot[axis] = ground - cloud.origin[axis]
+        ground_y = float(t.forward(foot[None])[0, 1])
+    done = impl.complete(canon, ground=ground_y)
     gen = t.inverse(done.points[done.generated])
     rows = np.arange(len(cloud))
     attrs = {k: np.concatenate([v, generated_attributes(cloud, rows, len(gen))[k]])

@@ -189,6 +189,11 @@ def test_complete_and_robustness_commands(tmp_path, capsys):
     assert flag.sum() > 500 and (flag == 0).sum() == len(orig)
     assert np.abs(done.world[flag == 0] - orig.world).max() < 1e-6  # observed points untouched
     assert set(done.attributes["intensity"][flag == 1]) == {900}
+    # with the ground given (the vehicle stands at z = 0 + 100 m), nothing is generated below it
+    code, _, _ = run_main(["complete", str(src), "--out", str(tmp_path / "g.laz"), "--ground", "100"], capsys)
+    assert code == 0
+    g = read_cloud(tmp_path / "g.laz")
+    assert g.world[g.attributes["completed"] == 1, 2].min() > 100.0 - 0.02
     code, stdout, _ = run_main(["robustness", str(src), "--json"], capsys)
     res = json.loads(stdout)
     assert set(res) == {"0.5", "0.25", "0.1", "0.05", "0.01"}

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from zvec_core.complete import IdentityCompleter, get_completer
-from zvec_core.complete._prior import _thin, observed_spacing, symmetry_plane
+from zvec_core.complete._body import thin
+from zvec_core.complete._prior import observed_spacing, symmetry_plane
 from zvec_core.config import CompleteConfig, PriorConfig, load_config
 from zvec_core.errors import ConfigError
 from zvec_core.metrics import chamfer_l1_genpc
@@ -61,9 +62,9 @@ def test_generated_density_matches_the_observation(side_view):
 
 def test_thinning_keeps_one_point_per_voxel(rng):
     pts = rng.random((5000, 3))
-    thin = _thin(pts, 0.1)
-    keys = {tuple(k) for k in np.floor((thin - pts.min(0)) / 0.1).astype(int)}
-    assert len(keys) == len(thin) <= 1000
+    kept = thin(pts, 0.1)
+    keys = {tuple(k) for k in np.floor((kept - pts.min(0)) / 0.1).astype(int)}
+    assert len(keys) == len(kept) <= 1000
 
 
 def test_bad_complete_config():

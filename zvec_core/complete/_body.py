@@ -124,19 +124,18 @@ class Body:
                        np.maximum(s, 0))
         return np.minimum(side, cap)
 
-    def distance(self, p: np.ndarray, offsets=(-0.03, -0.012, 0.0, 0.012, 0.03)) -> np.ndarray:
+    def distance(self, p: np.ndarray, offsets=(-0.02, 0.0, 0.02)) -> np.ndarray:
         """Approximate unsigned distance of points (N, 3) to the body's surface.
 
         Within one cross-section the distance misses the surface where the roof line
         slopes (bonnet, windscreen, rear window: the skin is nearer along x than in the
         section); the minimum over nearby sections, ``hypot(in-section distance, Δx)``,
         catches it (each term is the length of a path to a point on the skin)."""
-        best = None
-        for dx in offsets:
-            q = p if dx == 0 else p + np.array([dx, 0.0, 0.0])
-            d = np.hypot(self._section_distance(q), dx)
-            best = d if best is None else np.minimum(best, d)
-        return best
+        dx = np.asarray(offsets, dtype=np.float64)
+        q = np.repeat(p[None], len(dx), axis=0)  # all offsets in one vectorised pass
+        q[:, :, 0] += dx[:, None]
+        d = self._section_distance(q.reshape(-1, 3)).reshape(len(dx), len(p))
+        return np.min(np.hypot(d, dx[:, None]), axis=0)
 
     def inside(self, p: np.ndarray, margin: float = 0.0) -> np.ndarray:
         rho, r = self._rho(p)
@@ -175,24 +174,41 @@ class Body:
         top = self.top(u)
         bot = np.minimum(self.bottom(u), top - 1e-3)
         yc, b = (top + bot) / 2, (top - bot) / 2
-        perim = float(np.max(4 * b + 4 * self.half_width(u)))
-        n_a = int(np.clip(2 * perim / spacing, 32, 4000))  # ×2: super-ellipse arcs are uneven
-        t = np.linspace(0, 2 * np.pi, n_a, endpoint=False)
-        ct, st = np.cos(t), np.sin(t)
+        a0 = self.half_width(u)
+        # each section as a fine polyline in the polar angle φ (the parametric angle of a
+        # boxy super-ellipse leaves its flat sides nearly empty), tumblehome applied, then
+        # resampled at equal arc length
         n = self.exponent
-        ez = np.sign(ct) * np.abs(ct) ** (2 / n)
-        ey = np.sign(st) * np.abs(st) ** (2 / n)
-        # outward normal of the section ∝ (sign·|ez|^(n−1)/a, sign·|ey|^(n−1)/b): drop
-        # the underside, whose normals point down (it is hidden and not in the truth)
-        y = yc[:, None] + b[:, None] * ey[None]
+        phi = np.linspace(0, 2 * np.pi, 721)
+        c, s_ = np.cos(phi), np.sin(phi)
+        radius = (np.abs(c[None] / a0[:, None]) ** n + np.abs(s_[None] / b[:, None]) ** n) ** (-1 / n)
+        dz, dy = radius * c[None], radius * s_[None]
+        y = yc[:, None] + dy
         _, _, a = self._section(np.broadcast_to(xs[:, None], y.shape).ravel(), y.ravel())
-        a = a.reshape(y.shape)
-        z = self.z0 + a * ez[None]
-        ny = np.sign(ey) * np.abs(ey) ** (n - 1) / b[:, None]
-        nz = np.sign(ez) * np.abs(ez) ** (n - 1) / a
+        z = self.z0 + dz * (a.reshape(y.shape) / a0[:, None])
+        # outward normal ∝ (sign·|Δz/a|^(n−1)/a, sign·|Δy/b|^(n−1)/b): the underside's points
+        # down; it is hidden (and not in the truth), so it is dropped
+        ny = np.sign(dy) * np.abs(dy / b[:, None]) ** (n - 1) / b[:, None]
+        nz = np.sign(dz) * np.abs(dz / a0[:, None]) ** (n - 1) / a0[:, None]
         down = ny / np.maximum(np.hypot(ny, nz), 1e-12) < -0.9
-        x = np.broadcast_to(xs[:, None], y.shape)
-        skin = np.stack([x, y, z], -1)[~down]
+        seg = np.hypot(np.diff(y, axis=1), np.diff(z, axis=1))
+        cum = np.concatenate([np.zeros((len(xs), 1)), np.cumsum(seg, axis=1)], axis=1)
+        total = cum[:, -1]
+        n_a = int(np.clip(np.max(total) / spacing, 16, 4000))
+        q = (np.arange(n_a) + 0.5) / n_a  # shares of each section's perimeter
+        rows = np.arange(len(xs))
+        flat = (cum / total[:, None] + 2 * rows[:, None]).ravel()  # monotone over all sections
+        at = np.searchsorted(flat, (q[None] + 2 * rows[:, None]).ravel(), side="right") - 1
+        at = np.clip(at, 0, flat.size - 2)
+        w = (q[None] + 2 * rows[:, None]).ravel() - flat[at]
+        w = np.clip(w / np.maximum(flat[at + 1] - flat[at], 1e-12), 0, 1)
+        yf, zf, df = y.ravel(), z.ravel(), down.ravel()
+        ys_ = yf[at] + w * (yf[at + 1] - yf[at])
+        zs_ = zf[at] + w * (zf[at + 1] - zf[at])
+        keep = ~(df[at] & df[np.minimum(at + 1, flat.size - 1)])
+        x = np.repeat(xs, n_a)
+        # sections shorter than the longest are sampled denser; thinning evens them out
+        skin = thin(np.stack([x, ys_, zs_], 1)[keep], spacing)
         caps = [self._cap(x_end, spacing) for x_end, on in zip((self.x_r, self.x_f), self.caps) if on]
         pts = np.concatenate([skin, *caps])
         pts = pts[~self.in_wheels(pts, margin=0.2 * spacing)]
@@ -232,6 +248,17 @@ class Body:
         return pts[~self.inside(pts)]
 
 
+def thin(points: np.ndarray, size: float) -> np.ndarray:
+    """One point per voxel of edge ``size`` (the first in each)."""
+    if len(points) == 0:
+        return points
+    key = np.floor((points - points.min(axis=0)) / size).astype(np.int64)
+    dims = key.max(axis=0) + 1
+    flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    _, first = np.unique(flat, return_index=True)
+    return points[np.sort(first)]
+
+
 # --- fitting -------------------------------------------------------------------------
 _NAMES = ("x_r", "x_f", "z0", "half", "taper", "clearance", "rise", "exponent", "tumblehome", "belt")
 
@@ -252,12 +279,12 @@ def end_seen(points: np.ndarray, ground: float, height: float, end: int, depth: 
     x = points[:, 0]
     sel = x > x.max() - depth if end > 0 else x < x.min() + depth
     y = points[sel, 1]
-    return bool(len(y) >= max(20, 0.002 * len(points)) and np.percentile(y, 5) < ground + 0.4 * height
+    return bool(len(y) >= max(5, 0.002 * len(points)) and np.percentile(y, 5) < ground + 0.4 * height
                 and np.ptp(np.percentile(y, [5, 95])) > 0.2 * height)
 
 
 def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | None = None,
-             z0_weight: float = 5.0, seed: int = 0, max_points: int = 1200) -> tuple[Body, dict]:
+             z0_weight: float = 5.0, seed: int = 0, max_evaluations: int = 60, max_points: int = 1200) -> tuple[Body, dict]:
     """Fit a :class:`Body` to canonical points (N, 3) with symmetry plane estimate z0.
 
     ``symmetric``: z0 comes from mirror evidence (held near it with ``z0_weight``);
@@ -278,7 +305,9 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
         # a view from above never reaches the ground: a vehicle is about as high as
         # 0.86 × its width (0.8 sedan … 0.97 van); a view that saw less was cut off
         ground = lowest if roof - lowest > 0.7 * 2 * half else roof - HEIGHT_PER_WIDTH * 2 * half
-    height = roof - ground
+    # a degenerate observation (a plane, a line) still gets a well-posed fit
+    height = max(roof - ground, 0.05 * (x_hi - x_lo), 1e-3)
+    half = max(half, 1e-3)
     if not symmetric:  # one side seen: the width is a prior from length and height
         half = max(half, 0.25 * ((x_hi - x_lo) / LENGTH_PER_WIDTH + height / HEIGHT_PER_WIDTH))
     # unseen ends: extend to a typical length for the width (the missing end is hidden)
@@ -293,13 +322,14 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
             x_f += extra
         else:
             x_r, x_f = x_r - extra / 2, x_f + extra / 2
-    knots = np.linspace(x_r, x_f, K)
-    tops = np.full(K, np.nan)
-    step = (x_f - x_r) / (K - 1)
+    n_knots = K  # (fewer knots for sparse inputs make their roof line differ more, not less)
+    knots = np.linspace(x_r, x_f, n_knots)
+    tops = np.full(n_knots, np.nan)
+    step = (x_f - x_r) / (n_knots - 1)
     order = np.argsort(points[:, 0])
     xs = points[order, 0]
-    central = np.zeros(K, bool)  # the roof's middle seen at this knot
-    for i, xk in enumerate(knots):  # K knots, each a slice of the sorted points
+    central = np.zeros(n_knots, bool)  # the roof's middle seen at this knot
+    for i, xk in enumerate(knots):  # ≤ K knots, each a slice of the sorted points
         a, b = np.searchsorted(xs, [xk - step / 2, xk + step / 2])
         if b - a >= 5:
             sl = points[order[a:b]]
@@ -307,7 +337,7 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
             central[i] = np.count_nonzero(np.abs(sl[:, 2] - z0) < 0.5 * half) >= 5
     ok = np.isfinite(tops)
     measured = ok.copy()
-    tops = np.interp(knots, knots[ok], tops[ok]) if ok.any() else np.full(K, ground + height)
+    tops = np.interp(knots, knots[ok], tops[ok]) if ok.any() else np.full(n_knots, ground + height)
     prior_tops, prior_mask = _far_end_prior(tops, central, measured, ground, height, seen)
     tops = np.where(prior_mask, prior_tops, tops)
     body = Body(x_r=x_r, x_f=x_f, z0=z0, ground=ground, half=half, taper=0.1,
@@ -319,10 +349,10 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     # ground clearance of cars is 0.10–0.13 × their height (0.13–0.25 m); wheel points
     # would pull the sills down to the ground, so it stays near that
     lo = np.r_[x_r - 0.05, x_f - 0.05, z0 - 0.1, 0.5 * half, 0.0, 0.105 * height, 0.0, 2.0, 0.0, 0.35,
-               np.full(K, ground + 0.15 * height)]
+               np.full(n_knots, ground + 0.15 * height)]
     # nothing of the vehicle is much higher than its highest observed point
     hi = np.r_[x_r + 0.05, x_f + 0.05, z0 + 0.1, 1.5 * half + 1e-3, 0.3, 0.135 * height, 0.2 * height,
-               12.0, 0.45, 0.85, np.full(K, ground + 1.03 * height)]
+               12.0, 0.45, 0.85, np.full(n_knots, ground + 1.03 * height)]
     if not free_r:
         lo[0], hi[0] = x_r - 1e-9, x_r + 1e-9
     if not free_f:
@@ -341,11 +371,11 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
         d = f_scale * np.sqrt(2 * (np.sqrt(1 + (d / f_scale) ** 2) - 1))
         smooth = 0.05 * sqrt_n * np.diff(v[len(_NAMES):])
         profile = 0.3 * sqrt_n * (v[len(_NAMES):] - prior_tops)[prior_mask]
-        pri = [(0.5 if symmetric else 0.05) * sqrt_n * f_scale * (b.half - prior_half) / max(prior_half, 1e-6),
+        pri = [(0.5 if symmetric else 0.3) * sqrt_n * f_scale * (b.half - prior_half) / max(prior_half, 1e-6),
                (z0_weight if symmetric else 0.0) * sqrt_n * (b.z0 - z0)]
         return np.r_[d, smooth, pri, profile]
 
-    res = least_squares(residuals, v0, bounds=(lo, hi), max_nfev=60,
+    res = least_squares(residuals, v0, bounds=(lo, hi), max_nfev=max_evaluations, ftol=1e-4, xtol=1e-4,
                         jac_sparsity=_sparsity(p[:, 0], knots, len(_NAMES), prior_mask), tr_solver="lsmr", x_scale="jac", diff_step=1e-3)
     fitted = _unpack(res.x, body)
     # an end never seen stays open: its length is a guess, a wrong cap costs more than none
@@ -369,8 +399,8 @@ def _sparsity(x: np.ndarray, knots: np.ndarray, n_globals: int, prior_mask: np.n
     m = lil_matrix((n + (k - 1) + 2 + len(extra), n_globals + k), dtype=np.int8)
     m[:, :n_globals] = 1
     step = knots[1] - knots[0]
-    for j in range(k):  # K knots
-        rows = np.flatnonzero(np.abs(x - knots[j]) < 2 * step + 0.05)
+    for j in range(k):  # ≤ K knots
+        rows = np.flatnonzero(np.abs(x - knots[j]) < step + 0.03)
         m[rows, n_globals + j] = 1
     for j in range(k - 1):
         m[n + j, n_globals + j] = m[n + j, n_globals + j + 1] = 1

@@ -1,0 +1,141 @@
+"""The parametric vehicle body of the prior completer: distance, sampling, fitting."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from zvec_core.complete import get_completer
+from zvec_core.complete._body import K, Body, _far_end_prior, end_seen, fit_body
+from zvec_core.complete._prior import observed_spacing
+
+
+def _car(**kw) -> Body:
+    """A sedan-like body in canonical units (unit length, ground at y = −0.15)."""
+    u = np.linspace(0, 1, K)
+    roof = np.interp(u, [0, 0.05, 0.25, 0.38, 0.65, 0.78, 1], [0.62, 0.70, 0.70, 1, 1, 0.62, 0.58])
+    ground, height = -0.15, 0.30
+    args = dict(x_r=-0.5, x_f=0.5, z0=0.0, ground=ground, half=0.19, taper=0.12,
+                clearance=0.12 * height, rise=0.1 * height, exponent=6.0, tumblehome=0.22,
+                belt=0.62, tops=tuple(ground + height * roof))
+    args.update(kw)
+    return Body(**args)
+
+
+def test_distance_matches_brute_force_near_the_skin(rng):
+    body = _car()
+    dense = body.sample(0.002)
+    # points near the body's skin (the distance leaves out wheels; the sample leaves out
+    # the underside), pushed off along random directions
+    skin = dense[dense[:, 1] > body.ground + 2.2 * body.wheel_radius]
+    base = skin[rng.choice(len(skin), 3000, replace=False)]
+    # on the skin: zero (up to the sample's own spacing)
+    assert np.percentile(body.distance(base), 99) < 0.002
+    # a few millimetres off it (canonical; the fit's robust scale is 0.004): the closed
+    # form is within ~3 mm of the brute-force distance for nine points in ten
+    p = base + rng.normal(size=base.shape) * 0.005
+    err = np.abs(body.distance(p) - cKDTree(dense).query(p)[0])
+    assert np.percentile(err, 90) < 0.004
+    assert np.percentile(err, 99) < 0.015
+
+
+def test_samples_cover_the_surface_evenly():
+    body = _car(exponent=12.0)  # boxy: its parametric angle would leave the flat sides empty
+    spacing = 0.005
+    pts = body.sample(spacing)
+    fine = body.sample(0.0015)
+    holes = cKDTree(pts).query(fine)[0]
+    assert holes.max() < 3 * spacing
+    assert 0.5 < observed_spacing(pts) / spacing < 2.0
+
+
+def test_no_underside_and_nothing_inside_the_wheels():
+    body = _car()
+    pts = body.sample(0.004)
+    # the underside between the axles is hidden from any sensor and not sampled
+    mid = (np.abs(pts[:, 0]) < 0.15) & (np.abs(pts[:, 2]) < 0.1)
+    assert not np.any(mid & (pts[:, 1] < body.ground + body.clearance + 0.01))
+    assert not body.in_wheels(pts, margin=0.003).any()
+
+
+def test_fit_recovers_a_known_body(rng):
+    truth = _car(half=0.2, exponent=7.0, tumblehome=0.18)
+    obs = truth.sample(0.004)
+    obs = obs + rng.normal(scale=0.001, size=obs.shape)
+    fitted, info = fit_body(obs, 0.0, True, ground=truth.ground)
+    assert fitted.half == pytest.approx(truth.half, abs=0.005)
+    assert fitted.length == pytest.approx(truth.length, abs=0.02)
+    assert np.max(np.abs(np.array(fitted.tops) - truth.tops)) < 0.03
+    assert info["body_residual_median"] < 0.003
+    # and the fitted body is within a few millimetres of the truth everywhere
+    assert np.percentile(cKDTree(truth.sample(0.003)).query(fitted.sample(0.003))[0], 95) < 0.008
+
+
+def test_fit_estimates_the_ground_of_a_view_from_above(rng):
+    truth = _car()
+    pts = truth.sample(0.004)
+    roof_only = pts[pts[:, 1] > truth.ground + 0.6 * truth.height]
+    with_ground, _ = fit_body(roof_only, 0.0, True, ground=truth.ground)
+    guessed, _ = fit_body(roof_only, 0.0, True)
+    assert with_ground.ground == truth.ground
+    # from the height-to-width ratio of cars: within 15 % of the height
+    assert abs(guessed.ground - truth.ground) < 0.15 * truth.height
+
+
+def test_end_faces_seen_or_not():
+    truth = _car()
+    pts = truth.sample(0.004)
+    ground, height = truth.ground, truth.height
+    assert end_seen(pts, ground, height, 1) and end_seen(pts, ground, height, -1)
+    # cut off the rear half: what remains at −x is a slice through the cabin and the roof
+    # edge, not an end face; mimic a scanner that saw only the upper body there
+    front = pts[(pts[:, 0] > 0) | (pts[:, 1] > ground + 0.7 * height)]
+    front = front[front[:, 0] > -0.3]
+    assert end_seen(front, ground, height, 1) and not end_seen(front, ground, height, -1)
+
+
+def test_far_end_prior_gives_a_hidden_front_a_bonnet():
+    ground, height = 0.0, 1.0
+    tops = np.full(K, 1.0)
+    central = np.zeros(K, bool)
+    central[:10] = True  # roof seen only towards −x, tall there: an upright rear
+    measured = central.copy()
+    prior, mask = _far_end_prior(tops, central, measured, ground, height, {-1: True, 1: False})
+    assert mask[10:].all() and not mask[:10].any()
+    assert prior[-1] == pytest.approx(0.62) and prior[12] == pytest.approx(1.0)
+    # a low seen end (a bonnet or a boot): nothing is assumed
+    low = tops.copy()
+    low[:3] = 0.6
+    _, mask = _far_end_prior(low, central, measured, ground, height, {-1: True, 1: False})
+    assert not mask.any()
+
+
+@pytest.mark.parametrize("shape", ["plane", "line", "blob"])
+def test_degenerate_inputs_complete_without_error(rng, shape):
+    n = 500
+    if shape == "plane":
+        pts = np.c_[rng.uniform(-0.5, 0.5, n), np.zeros(n), rng.uniform(-0.2, 0.2, n)]
+    elif shape == "line":
+        pts = np.c_[np.linspace(-0.5, 0.5, n), np.zeros(n), np.zeros(n)]
+    else:
+        pts = rng.normal(scale=0.05, size=(n, 3))
+    out = get_completer().complete(pts)
+    np.testing.assert_array_equal(out.points[:n], pts)
+    assert np.isfinite(out.points).all()
+
+
+def test_sparse_input_is_completed_as_densely_as_the_whole(rng):
+    body = _car()
+    full = body.sample(0.003)
+    full = full[full[:, 1] > body.ground + 0.3 * body.height]  # everything but the lower body
+    sparse = full[rng.choice(len(full), len(full) // 100, replace=False)]
+    c_full = get_completer().complete(full, ground=body.ground)
+    c_sparse = get_completer().complete(sparse, ground=body.ground)
+    # the far side and the gaps between the sparse points are filled, at about the
+    # spacing of a surface of ``target_points`` (not at the sparse input's spacing)
+    s_gen = observed_spacing(c_sparse.points[c_sparse.generated])
+    assert s_gen < 0.4 * observed_spacing(sparse)
+    assert s_gen < 2 * observed_spacing(c_full.points[c_full.generated])
+    gaps = cKDTree(c_sparse.points).query(body.sample(0.004))[0]
+    assert np.percentile(gaps, 95) < 0.015
