@@ -12,7 +12,7 @@ from prefect import task
 from zvec_core.cloud import PointCloud
 from zvec_core.figures import save_vehicle
 from zvec_core.io import write_cloud
-from zvec_core.metrics import chamfer, kl_occupancy, no_reference_metrics
+from zvec_core.metrics import chamfer, kl_occupancy, no_reference_metrics, uniform_resample
 from zvec_core.preprocess import PreprocessRecord
 from zvec_core.recompose import RestoredInstance, recompose
 from zvec_core.report import write_report
@@ -103,7 +103,8 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
                    metrics={"n_generated": int(done.attributes["generated"].sum()),
                             "kl_vs_partial": kl_occupancy(canon.xyz, done.xyz),
                             "chamfer_l1_vs_partial": l1, "chamfer_l2_vs_partial": l2,
-                            **no_reference_metrics(done.xyz), "seconds": v.get("seconds")})
+                            # on 16 384 even samples, GenPC's evaluation size (and 10× cheaper)
+                            **no_reference_metrics(uniform_resample(done.xyz)), "seconds": v.get("seconds")})
         docs.append(doc)
     removed = np.zeros(len(scan), bool)
     removed[outliers] = True

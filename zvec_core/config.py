@@ -196,7 +196,7 @@ class PriorConfig(_Stage):
     density_k: int = Field(8, ge=2, description="neighbours for the observed spacing (generated density matches it)")
     max_points: int = Field(100000, ge=100, description="cap on generated points per vehicle")
     target_points: int = Field(
-        65536, ge=100,
+        32768, ge=100,
         description="generated points are never sparser than a surface of this many (so that the 16 384-point "
         "evaluation sample of a sparse input's completion is as even as a dense one's)",
     )
