@@ -194,7 +194,7 @@ class PriorConfig(_Stage):
         0.008, gt=0, description="canonical units; a surface point within this of the observed is observed"
     )
     density_k: int = Field(8, ge=2, description="neighbours for the observed spacing (generated density matches it)")
-    max_points: int = Field(100000, ge=100, description="cap on generated points per vehicle")
+    max_points: int = Field(50000, ge=100, description="cap on generated points per vehicle (their spacing never finer than a surface of this many)")
     target_points: int = Field(
         32768, ge=100,
         description="generated points are never sparser than a surface of this many (so that the 16 384-point "
