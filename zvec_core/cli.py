@@ -524,7 +524,7 @@ def complete(
 @app.command("robustness")
 def robustness_cmd(
     inputs: list[Path] = typer.Argument(..., help="Partial vehicle clouds (e.g. ../shared/data/waymo_car/*.ply)."),
-    up: str = typer.Option("z", help="Up axis of the inputs: z or y."),
+    up: str = typer.Option("z", help="Up axis of the inputs: z (scans) or y (the Waymo partials of GenPC)."),
     completer: str = typer.Option("prior", help="prior or none."),
     seed: int = typer.Option(0, help="Downsampling seed."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),

@@ -194,13 +194,13 @@ class PriorConfig(_Stage):
         0.008, gt=0, description="canonical units; a surface point within this of the observed is observed"
     )
     density_k: int = Field(8, ge=2, description="neighbours for the observed spacing (generated density matches it)")
-    max_points: int = Field(50000, ge=100, description="cap on generated points per vehicle (their spacing never finer than a surface of this many)")
+    max_points: int = Field(20000, ge=100, description="cap on generated points per vehicle (their spacing never finer than a surface of this many)")
     target_points: int = Field(
         32768, ge=100,
         description="generated points are never sparser than a surface of this many (so that the 16 384-point "
         "evaluation sample of a sparse input's completion is as even as a dense one's)",
     )
-    fit_iterations: int = Field(60, ge=1, description="most least-squares evaluations of the body fit")
+    fit_iterations: int = Field(20, ge=1, description="most least-squares evaluations of the body fit")
     seed: int = Field(0, description="random seed (sampling)")
 
 

@@ -284,7 +284,7 @@ def end_seen(points: np.ndarray, ground: float, height: float, end: int, depth: 
 
 
 def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | None = None,
-             z0_weight: float = 5.0, seed: int = 0, max_evaluations: int = 60, max_points: int = 800) -> tuple[Body, dict]:
+             z0_weight: float = 5.0, seed: int = 0, max_evaluations: int = 60, max_points: int = 600) -> tuple[Body, dict]:
     """Fit a :class:`Body` to canonical points (N, 3) with symmetry plane estimate z0.
 
     ``symmetric``: z0 comes from mirror evidence (held near it with ``z0_weight``);
