@@ -106,13 +106,6 @@ class Body:
         rho = ((dz / a) ** n + (np.abs(dy) / b) ** n) ** (1 / n)
         return rho, r
 
-    def top_slope(self, x):
-        """d top / d x (per roof-line interval)."""
-        k = len(self.tops)
-        slopes = np.diff(self.tops) / max(self.length / (k - 1), 1e-9)
-        i = np.clip((self.u(x) * (k - 1)).astype(np.int64), 0, k - 2)
-        return slopes[i]
-
     def _section_distance(self, p: np.ndarray) -> np.ndarray:
         """Distance to the skin within the cross-section at each point's own x (radial,
         < 0 inside), and axial distance past the ends."""
