@@ -162,20 +162,13 @@ def normalize_instances(store_url: str, key: str, scan_key: str, seg_key: str,
         digest = hashlib.sha256(canonical.tobytes()).hexdigest()
         meta = {"points_sha256": digest, "instance_id": iid}
         if ground is not None:
-            meta["ground_y"] = ground_under(scan.xyz[rows], ground, transform)
+            meta["ground_y"] = transform.ground_height(scan.xyz[rows], ground.normal, ground.d)
         store.put_cloud(ikey, PointCloud(canonical),
                         extra={"transform.json": transform.model_dump_json().encode(),
                                "rows.npy": array_bytes(rows)},
                         meta=meta)
     store.put(key, {"keys.json": json_bytes({str(k): v for k, v in instance_keys.items()})})
     return instance_keys
-
-
-def ground_under(points: np.ndarray, ground, transform) -> float:
-    """Canonical y of the ground plane's point under the vehicle's centroid."""
-    c = points.mean(axis=0)
-    foot = c - ground.height(c[None])[0] * np.asarray(ground.normal)
-    return float(transform.forward(foot[None])[0, 1])
 
 
 @task(name="complete", cache_key_fn=_key, retries=2, retry_delay_seconds=5)

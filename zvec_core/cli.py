@@ -500,11 +500,9 @@ def complete(
     t0 = time.perf_counter()
     canon, t = normalize(cloud.xyz, NormalizeConfig(input_frame=f"{up}_up"))
     ground_y = None
-    if ground is not None:  # the point of the ground under the centroid, in canonical y
+    if ground is not None:  # a level floor at that height, in the file's local coordinates
         axis = 2 if up == "z" else 1
-        foot = cloud.xyz.mean(axis=0)
-        foot[axis] = ground - cloud.origin[axis]
-        ground_y = float(t.forward(foot[None])[0, 1])
+        ground_y = t.ground_height(cloud.xyz, np.eye(3)[axis], ground - cloud.origin[axis])
     done = impl.complete(canon, ground=ground_y)
     gen = t.inverse(done.points[done.generated])
     rows = np.arange(len(cloud))

@@ -64,6 +64,14 @@ class CanonicalTransform(BaseModel):
         a, r = np.asarray(self.axis), np.asarray(self.rotation)
         return ((points * self.scale + self.offset) @ r + self.centroid) @ a
 
+    def ground_height(self, points: np.ndarray, normal, d: float) -> float:
+        """Canonical y of the plane ``normal · p = d`` (input frame) under the centroid of
+        ``points``: where the completer should put the floor."""
+        n = np.asarray(normal, dtype=np.float64)
+        c = np.asarray(points, dtype=np.float64).mean(axis=0)
+        foot = c - (c @ n - d) * n
+        return float(self.forward(foot[None])[0, 1])
+
     def long_axis_input(self) -> np.ndarray:
         """Unit vector of the canonical +X axis expressed in the input frame."""
         a, r = np.asarray(self.axis), np.asarray(self.rotation)
