@@ -12,6 +12,8 @@ child — redoes only that vehicle.
 
 from __future__ import annotations
 
+import zvec_core  # noqa: F401  (first: its BLAS thread setting must precede numpy and scipy)
+
 import os
 from pathlib import Path
 

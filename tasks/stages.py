@@ -50,9 +50,9 @@ def _stage_modules(stage: str) -> tuple:
     if stage == "normalize":
         return (normalize_mod,)
     if stage == "complete":
-        from zvec_core.complete import _prior
+        from zvec_core.complete import _body, _prior
 
-        return (complete_mod, _prior)
+        return (complete_mod, _prior, _body)
     return ()
 
 

@@ -199,3 +199,19 @@ def test_rerun_in_place_rewrites_only_the_manifest(garage, tmp_path):
     partial.write_bytes(b"damaged")
     scan_flow(str(scan), str(run), None, store)
     assert read_cloud(partial).attributes["point_index"].size > 0  # damaged output rewritten
+
+
+def test_stage_code_versions_cover_every_module_they_run():
+    """A change to any completer module must invalidate cached completions (the body fit
+    once lived outside the complete stage's version and edits to it were served stale)."""
+    import pkgutil
+
+    import zvec_core.complete
+    import zvec_core.segment
+    from tasks.stages import _stage_modules
+
+    for stage, package in (("complete", zvec_core.complete), ("segment", zvec_core.segment)):
+        versioned = {Path(m.__file__).resolve() for m in _stage_modules(stage)}
+        for info in pkgutil.iter_modules(package.__path__):
+            path = Path(package.__path__[0], info.name + ".py").resolve()
+            assert path in versioned, f"{stage} stage version misses {info.name}"

@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from zvec_core.complete import get_completer
-from zvec_core.complete._body import K, Body, _far_end_prior, end_seen, fit_body
+from zvec_core.complete._body import K, _NAMES, Body, _batch, _far_end_prior, _Objective, _pack, end_seen, fit_body
 from zvec_core.complete._prior import observed_spacing
 
 
@@ -38,6 +38,43 @@ def test_distance_matches_brute_force_near_the_skin(rng):
     err = np.abs(body.distance(p) - cKDTree(dense).query(p)[0])
     assert np.percentile(err, 90) < 0.004
     assert np.percentile(err, 99) < 0.015
+
+
+def test_a_batch_of_bodies_gives_each_bodys_distances(rng):
+    bodies = [_car(), _car(half=0.17, exponent=3.0, x_f=0.45), _car(tumblehome=0.0, z0=0.02)]
+    p = rng.uniform([-0.6, -0.2, -0.3], [0.6, 0.25, 0.3], size=(500, 3))
+    V = np.stack([_pack(b) for b in bodies])
+    batch = _batch(V, bodies[0]).distance(p)
+    for i, b in enumerate(bodies):
+        np.testing.assert_allclose(batch[i], b.distance(p), rtol=1e-12, atol=1e-12)
+
+
+def test_batched_jacobian_equals_column_by_column_differences(rng):
+    body = _car()
+    p = body.sample(0.01)
+    p = p[rng.choice(len(p), 400, replace=False)] + rng.normal(size=(400, 3)) * 0.01
+    v = _pack(body)
+    lo, hi = v - 0.05, v + 0.05
+    hi[_NAMES.index("x_f")] = v[_NAMES.index("x_f")] + 1e-4  # the step turns backwards
+    lo[_NAMES.index("x_r")], hi[_NAMES.index("x_r")] = v[_NAMES.index("x_r")] - 1e-9, v[_NAMES.index("x_r")] + 1e-9
+    A, c = rng.normal(size=(5, len(v))), rng.normal(size=5)
+    obj = _Objective(body, p, A, c, lo, hi, 0.004)
+    jac = obj.jacobian(v)
+    f0 = obj.residuals(v)
+    for j in range(len(v)):
+        if j == _NAMES.index("x_r"):  # pinned by its bounds
+            assert not jac[:len(p), j].any()
+            continue
+        h = 1e-3 * max(1.0, abs(v[j])) * (1 if v[j] >= 0 else -1)
+        if v[j] + h > hi[j]:
+            h = -h
+        e = np.zeros(len(v))
+        e[j] = h
+        ref = (obj.residuals(v + e) - f0) / h
+        # (the nearest section is held: where the step changes it, the two differ)
+        assert np.mean(np.isclose(jac[:, j], ref, rtol=1e-9, atol=1e-9)) > 0.99
+        np.testing.assert_allclose(jac[:, j], ref, rtol=0, atol=0.1)
+    assert np.abs(jac[:len(p), len(_NAMES):]).sum(axis=0).min() > 0  # every knot moves some point
 
 
 def test_samples_cover_the_surface_evenly():

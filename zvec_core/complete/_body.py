@@ -38,6 +38,7 @@ WHEEL_WIDTH = 0.24  # tyre width / half-width
 HEIGHT_PER_WIDTH = 0.86  # height / width (0.8 sedan … 0.97 van)
 LENGTH_PER_WIDTH = 2.55  # length / width of a typical car (2.4 hatchback … 2.85 pickup)
 END_ZONE = 0.7  # |2u − 1| beyond which the ends taper and the underside rises
+SECTION_OFFSETS = (-0.02, 0.0, 0.02)  # neighbouring sections a distance looks into (Δx)
 
 
 @dataclass(frozen=True)
@@ -64,20 +65,20 @@ class Body:
 
     @property
     def height(self) -> float:
-        return max(self.tops) - self.ground
+        return _highest(self.tops) - self.ground
 
     @property
     def wheel_radius(self) -> float:
         return WHEEL_RADIUS * self.height
 
     def u(self, x):
-        return np.clip((x - self.x_r) / max(self.length, 1e-6), 0.0, 1.0)
+        return np.clip((x - self.x_r) / np.maximum(self.length, 1e-6), 0.0, 1.0)
 
     def _end(self, u):
         return np.clip((np.abs(2 * u - 1) - END_ZONE) / (1 - END_ZONE), 0.0, 1.0)
 
     def top(self, u):
-        return np.interp(u, np.linspace(0, 1, len(self.tops)), self.tops)
+        return _interp_knots(u, self.tops)
 
     def bottom(self, u):
         return self.ground + self.clearance + self.rise * self._end(u) ** 2
@@ -92,7 +93,7 @@ class Body:
         bot = np.minimum(self.bottom(u), top - 1e-3)
         yc, b = (top + bot) / 2, (top - bot) / 2
         belt = self.ground + self.belt * self.height
-        narrowing = np.clip((y - belt) / max(self.height + self.ground - belt, 1e-6), 0.0, 1.0)
+        narrowing = np.clip((y - belt) / np.maximum(self.height + self.ground - belt, 1e-6), 0.0, 1.0)
         a = self.half_width(u) * (1 - self.tumblehome * narrowing)
         return yc, b, np.maximum(a, 1e-4)
 
@@ -111,24 +112,33 @@ class Body:
         < 0 inside), and axial distance past the ends."""
         rho, r = self._rho(p)
         s = r * (1 - 1 / np.maximum(rho, 1e-9))
-        past = np.maximum.reduce([p[:, 0] - self.x_f, self.x_r - p[:, 0], np.zeros(len(p))])
+        x = p[:, 0]
+        past = np.maximum(np.maximum(x - self.x_f, self.x_r - x), 0.0)
         side = np.hypot(s, past)
-        cap = np.hypot(np.minimum(np.abs(p[:, 0] - self.x_f), np.abs(p[:, 0] - self.x_r)),
+        cap = np.hypot(np.minimum(np.abs(x - self.x_f), np.abs(x - self.x_r)),
                        np.maximum(s, 0))
         return np.minimum(side, cap)
 
-    def distance(self, p: np.ndarray, offsets=(-0.02, 0.0, 0.02)) -> np.ndarray:
+    def distance(self, p: np.ndarray, offsets=SECTION_OFFSETS) -> np.ndarray:
         """Approximate unsigned distance of points (N, 3) to the body's surface.
 
         Within one cross-section the distance misses the surface where the roof line
         slopes (bonnet, windscreen, rear window: the skin is nearer along x than in the
         section); the minimum over nearby sections, ``hypot(in-section distance, Δx)``,
-        catches it (each term is the length of a path to a point on the skin)."""
+        catches it (each term is the length of a path to a point on the skin).
+
+        A body of parameter arrays of shape (G, 1) (tops (G, K), see :func:`_batch`)
+        gives the distances of G bodies at once, shape (G, N)."""
+        return self._offset_distances(p, offsets).min(axis=-2)
+
+    def _offset_distances(self, p: np.ndarray, offsets) -> np.ndarray:
+        """``hypot(in-section distance at x + Δx, Δx)`` for each offset: (…, offsets, N)."""
         dx = np.asarray(offsets, dtype=np.float64)
         q = np.repeat(p[None], len(dx), axis=0)  # all offsets in one vectorised pass
         q[:, :, 0] += dx[:, None]
-        d = self._section_distance(q.reshape(-1, 3)).reshape(len(dx), len(p))
-        return np.min(np.hypot(d, dx[:, None]), axis=0)
+        d = self._section_distance(q.reshape(-1, 3))
+        d = d.reshape(d.shape[:-1] + (len(dx), len(p)))
+        return np.hypot(d, dx[:, None])
 
     def inside(self, p: np.ndarray, margin: float = 0.0) -> np.ndarray:
         rho, r = self._rho(p)
@@ -252,12 +262,38 @@ def thin(points: np.ndarray, size: float) -> np.ndarray:
     return points[np.sort(first)]
 
 
+def _highest(tops):
+    """Highest roof knot: a float, or (G, 1) for a batch of roof lines (G, K)."""
+    t = np.asarray(tops, dtype=np.float64)
+    return float(t.max()) if t.ndim == 1 else t.max(axis=-1, keepdims=True)
+
+
+def _interp_knots(u, tops):
+    """The roof line, piecewise linear over equally spaced knots, at u ∈ [0, 1]; ``tops``
+    (K,) or a batch (G, K) with u (G, N)."""
+    t = np.asarray(tops, dtype=np.float64)
+    k = t.shape[-1]
+    s = np.asarray(u, dtype=np.float64) * (k - 1)
+    i = np.clip(np.floor(s).astype(np.intp), 0, k - 2)
+    w = s - i
+    if t.ndim == 1:
+        lo, hi = t[i], t[i + 1]
+    else:
+        lo, hi = np.take_along_axis(t, i, axis=-1), np.take_along_axis(t, i + 1, axis=-1)
+    return lo + w * (hi - lo)
+
+
 # --- fitting -------------------------------------------------------------------------
 _NAMES = ("x_r", "x_f", "z0", "half", "taper", "clearance", "rise", "exponent", "tumblehome", "belt")
 
 
 def _pack(body: Body) -> np.ndarray:
     return np.array([getattr(body, k) for k in _NAMES] + list(body.tops))
+
+
+def _batch(V: np.ndarray, template: Body) -> Body:
+    """G bodies in one: parameter arrays (G, 1), roof lines (G, K) (for :meth:`Body.distance`)."""
+    return replace(template, **{k: V[:, i:i + 1] for i, k in enumerate(_NAMES)}, tops=V[:, len(_NAMES):])
 
 
 def _unpack(v: np.ndarray, template: Body) -> Body:
@@ -356,20 +392,29 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     prior_half = 0.25 * ((x_f - x_r) / LENGTH_PER_WIDTH + height / HEIGHT_PER_WIDTH)
     f_scale = 0.004
 
-    def residuals(v):
-        b = _unpack(v, body)
-        d = b.distance(p)
-        # soft-L1 on the data only (wheels, mirrors, noise are outliers to the body); the
-        # priors stay quadratic: r = √(2 f² (√(1 + (d/f)²) − 1)), r² the soft-L1 cost
-        d = f_scale * np.sqrt(2 * (np.sqrt(1 + (d / f_scale) ** 2) - 1))
-        smooth = 0.05 * sqrt_n * np.diff(v[len(_NAMES):])
-        profile = 0.3 * sqrt_n * (v[len(_NAMES):] - prior_tops)[prior_mask]
-        pri = [(0.5 if symmetric else 0.3) * sqrt_n * f_scale * (b.half - prior_half) / max(prior_half, 1e-6),
-               (z0_weight if symmetric else 0.0) * sqrt_n * (b.z0 - z0)]
-        return np.r_[d, smooth, pri, profile]
-
-    res = least_squares(residuals, v0, bounds=(lo, hi), max_nfev=max_evaluations, ftol=1e-4, xtol=1e-4,
-                        jac_sparsity=_sparsity(p[:, 0], knots, len(_NAMES), prior_mask), tr_solver="lsmr", x_scale="jac", diff_step=1e-3)
+    # the priors are linear in the parameters: rows A v − c
+    n_g, n_v = len(_NAMES), len(v0)
+    rows_a, rows_c = [], []
+    for j in range(n_knots - 1):  # first-difference smoothing of the roof line
+        r = np.zeros(n_v)
+        r[n_g + j], r[n_g + j + 1] = -0.05 * sqrt_n, 0.05 * sqrt_n
+        rows_a.append(r), rows_c.append(0.0)
+    r = np.zeros(n_v)  # width prior
+    w = (0.5 if symmetric else 0.3) * sqrt_n * f_scale / max(prior_half, 1e-6)
+    r[_NAMES.index("half")] = w
+    rows_a.append(r), rows_c.append(w * prior_half)
+    r = np.zeros(n_v)  # the mirror evidence holds the plane
+    r[_NAMES.index("z0")] = z0_weight if symmetric else 0.0
+    rows_a.append(r * sqrt_n), rows_c.append(r[_NAMES.index("z0")] * sqrt_n * z0)
+    for j in np.flatnonzero(prior_mask):  # the roof line of a hidden end
+        r = np.zeros(n_v)
+        r[n_g + j] = 0.3 * sqrt_n
+        rows_a.append(r), rows_c.append(0.3 * sqrt_n * prior_tops[j])
+    obj = _Objective(body, p, np.array(rows_a), np.array(rows_c), lo, hi, f_scale)
+    res = least_squares(obj.residuals, v0, jac=obj.jacobian, bounds=(lo, hi), max_nfev=max_evaluations,
+                        # lsmr rather than the exact (SVD) trust-region step: same speed here, and on
+                        # the 60-vehicle benchmark F@5 cm 0.866 vs 0.858, KL at 1 % 2.1 vs 2.5
+                        ftol=1e-4, xtol=1e-4, tr_solver="lsmr", x_scale="jac")
     fitted = _unpack(res.x, body)
     # an end never seen stays open: its length is a guess, a wrong cap costs more than none
     fitted = replace(fitted, wheel_x=_wheel_positions(points, fitted), caps=(seen[-1], seen[1]))
@@ -380,26 +425,47 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
                     "length": fitted.length}
 
 
-def _sparsity(x: np.ndarray, knots: np.ndarray, n_globals: int, prior_mask: np.ndarray):
-    """Which residual depends on which parameter: the shape parameters touch every point,
-    a roof-line knot only the points within two knot intervals of it (finite differences
-    then perturb knots three at a time instead of one by one)."""
-    from scipy.sparse import lil_matrix
+class _Objective:
+    """Residuals and forward-difference Jacobian of the body fit.
 
-    k = len(knots)
-    n = len(x)
-    extra = np.flatnonzero(prior_mask)
-    m = lil_matrix((n + (k - 1) + 2 + len(extra), n_globals + k), dtype=np.int8)
-    m[:, :n_globals] = 1
-    step = knots[1] - knots[0]
-    for j in range(k):  # ≤ K knots
-        rows = np.flatnonzero(np.abs(x - knots[j]) < step + 0.03)
-        m[rows, n_globals + j] = 1
-    for j in range(k - 1):
-        m[n + j, n_globals + j] = m[n + j, n_globals + j + 1] = 1
-    for i, j in enumerate(extra):
-        m[n + k + 1 + i, n_globals + j] = 1
-    return m.tocsr()
+    Data residuals are robust (soft-L1 on the data only: wheels, mirrors and noise are
+    outliers to the body; the priors stay quadratic): r = √(2 f² (√(1 + (d/f)²) − 1)),
+    r² the soft-L1 cost. The priors are linear in the parameters, rows ``A v − c``.
+
+    The Jacobian perturbs every parameter in one array pass over G bodies (scipy's own
+    finite differences call the residuals once per column group: many small numpy calls
+    holding the GIL, so that two task threads could not fit two vehicles at once). A
+    point's distance is a minimum over neighbouring sections (:meth:`Body.distance`);
+    its derivative is that of the nearest one, so the perturbed bodies are evaluated at
+    that section only (a third of the work; equal to differencing the minimum except
+    where a step of 10⁻³ changes which section is nearest).
+    """
+
+    def __init__(self, body: Body, p: np.ndarray, A: np.ndarray, c: np.ndarray, lo: np.ndarray,
+                 hi: np.ndarray, f_scale: float):
+        self.body, self.p, self.A, self.c, self.lo, self.hi, self.f_scale = body, p, A, c, lo, hi, f_scale
+
+    def _robust(self, d: np.ndarray) -> np.ndarray:
+        f = self.f_scale
+        return f * np.sqrt(2 * (np.sqrt(1 + (d / f) ** 2) - 1))
+
+    def residuals(self, v: np.ndarray) -> np.ndarray:
+        d = _batch(v[None], self.body).distance(self.p, SECTION_OFFSETS)[0]
+        return np.r_[self._robust(d), self.A @ v - self.c]
+
+    def jacobian(self, v: np.ndarray) -> np.ndarray:
+        h = 1e-3 * np.where(v >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(v))
+        h = np.where(v + h > self.hi, -h, h)  # step back from an upper bound
+        fixed = (v + h > self.hi) | (v + h < self.lo)
+        h = np.where(fixed, 1.0, h)  # a parameter pinned by its bounds gets a zero column
+        all_dx = _batch(v[None], self.body)._offset_distances(self.p, SECTION_OFFSETS)[0]
+        nearest = np.asarray(SECTION_OFFSETS)[np.argmin(all_dx, axis=0)]
+        q = self.p.copy()
+        q[:, 0] += nearest
+        bodies = _batch(v + np.diag(np.where(fixed, 0.0, h)), self.body)
+        d = np.hypot(bodies._section_distance(q), nearest)
+        f0 = self._robust(all_dx.min(axis=0))
+        return np.vstack([((self._robust(d) - f0) / h[:, None]).T, self.A])
 
 
 def _far_end_prior(tops: np.ndarray, central: np.ndarray, measured: np.ndarray, ground: float,

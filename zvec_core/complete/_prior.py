@@ -42,11 +42,12 @@ from ._body import fit_body, thin
 _SURFACE_AREA = 1.6
 
 
-def observed_spacing(points: np.ndarray, k: int = 8) -> float:
-    """Median distance to the k-th neighbour / √k: the observation's point spacing."""
+def observed_spacing(points: np.ndarray, k: int = 8, tree: cKDTree | None = None) -> float:
+    """Median distance to the k-th neighbour / √k: the observation's point spacing
+    (``tree``: a KD-tree of ``points`` already built)."""
     n = len(points)
     sample = points if n <= 5000 else points[np.random.default_rng(0).choice(n, 5000, replace=False)]
-    d, _ = cKDTree(points).query(sample, k=min(k + 1, n))
+    d, _ = (tree or cKDTree(points)).query(sample, k=min(k + 1, n))
     return float(np.median(d[:, -1]) / math.sqrt(k) * 1.5)
 
 
@@ -65,21 +66,25 @@ def symmetry_plane(points: np.ndarray, *, quantile: float = 50.0, margin: float 
     lo, hi = points[:, 2].min(), points[:, 2].max()
     cap = 0.1  # distances beyond are "no counterpart" (and stop the search early)
 
-    def score(z0: float) -> float:
-        far = np.abs(sample[:, 2] - z0) > margin
-        if far.mean() < 0.2:
-            return np.inf
-        m = sample[far].copy()
-        m[:, 2] = 2 * z0 - m[:, 2]
+    def scores(z0s: np.ndarray) -> np.ndarray:
+        """The score of every candidate plane, mirrored images queried in one call."""
+        far = np.abs(sample[None, :, 2] - z0s[:, None]) > margin  # (candidates, sample)
+        which, rows = np.nonzero(far)
+        m = sample[rows].copy()
+        m[:, 2] = 2 * z0s[which] - m[:, 2]
         d, _ = tree.query(m, k=1, distance_upper_bound=cap)
-        return float(np.percentile(np.minimum(d, cap), quantile))
+        d = np.minimum(d, cap)
+        out = np.full(len(z0s), np.inf)
+        bounds = np.r_[0, np.cumsum(far.sum(axis=1))]
+        for i in np.flatnonzero(far.mean(axis=1) >= 0.2):  # ≤ 41 candidates
+            out[i] = np.percentile(d[bounds[i]:bounds[i + 1]], quantile)
+        return out
 
     grid = np.linspace(lo, hi, 41)
-    scores = [score(z) for z in grid]
-    best = float(grid[int(np.argmin(scores))])
+    best = float(grid[int(np.argmin(scores(grid)))])
     step = (hi - lo) / 40
     fine = np.linspace(best - step, best + step, 21)
-    fs = [score(z) for z in fine]
+    fs = scores(fine)
     k = int(np.argmin(fs))
     return float(fine[k]), float(fs[k])
 
@@ -108,7 +113,8 @@ class PriorCompleter:
         info: dict = {}
         if len(p) < 20:
             return Completion(p.copy(), np.zeros(len(p), bool), {"skipped": "fewer than 20 points"})
-        observed = observed_spacing(p, cfg.density_k)
+        tree = cKDTree(p)
+        observed = observed_spacing(p, cfg.density_k, tree)
         # generated points follow the observed spacing, but never sparser than a surface of
         # ``target_points``, nor denser than one of ``max_points``. A sparse observation
         # covers only what lies within one generated spacing of its points: the body fills
@@ -116,7 +122,6 @@ class PriorCompleter:
         spacing = min(observed, math.sqrt(_SURFACE_AREA / cfg.target_points))
         spacing = max(spacing, math.sqrt(_SURFACE_AREA / cfg.max_points))
         cover = spacing if observed > 1.5 * spacing else max(cfg.coverage_radius, 1.5 * spacing)
-        tree = cKDTree(p)
         z0, residual = symmetry_plane(p)
         # the residual of a sparse observation is at least about half its spacing
         symmetric = residual <= cfg.symmetry_max_residual + 0.5 * observed
