@@ -395,21 +395,22 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     # the priors are linear in the parameters: rows A v − c
     n_g, n_v = len(_NAMES), len(v0)
     rows_a, rows_c = [], []
+
+    def prior(cols, weights, target):
+        r = np.zeros(n_v)
+        r[cols] = weights
+        rows_a.append(r)
+        rows_c.append(target)
+
+    s = 0.05 * sqrt_n
     for j in range(n_knots - 1):  # first-difference smoothing of the roof line
-        r = np.zeros(n_v)
-        r[n_g + j], r[n_g + j + 1] = -0.05 * sqrt_n, 0.05 * sqrt_n
-        rows_a.append(r), rows_c.append(0.0)
-    r = np.zeros(n_v)  # width prior
+        prior([n_g + j, n_g + j + 1], [-s, s], 0.0)
     w = (0.5 if symmetric else 0.3) * sqrt_n * f_scale / max(prior_half, 1e-6)
-    r[_NAMES.index("half")] = w
-    rows_a.append(r), rows_c.append(w * prior_half)
-    r = np.zeros(n_v)  # the mirror evidence holds the plane
-    r[_NAMES.index("z0")] = z0_weight if symmetric else 0.0
-    rows_a.append(r * sqrt_n), rows_c.append(r[_NAMES.index("z0")] * sqrt_n * z0)
+    prior([_NAMES.index("half")], [w], w * prior_half)  # width
+    if symmetric:  # the mirror evidence holds the plane
+        prior([_NAMES.index("z0")], [z0_weight * sqrt_n], z0_weight * sqrt_n * z0)
     for j in np.flatnonzero(prior_mask):  # the roof line of a hidden end
-        r = np.zeros(n_v)
-        r[n_g + j] = 0.3 * sqrt_n
-        rows_a.append(r), rows_c.append(0.3 * sqrt_n * prior_tops[j])
+        prior([n_g + j], [0.3 * sqrt_n], 0.3 * sqrt_n * prior_tops[j])
     obj = _Objective(body, p, np.array(rows_a), np.array(rows_c), lo, hi, f_scale)
     res = least_squares(obj.residuals, v0, jac=obj.jacobian, bounds=(lo, hi), max_nfev=max_evaluations,
                         # lsmr rather than the exact (SVD) trust-region step: same speed here, and on

@@ -4,9 +4,9 @@ Works in the canonical frame (Y up, X along the vehicle, Z across it, unit exten
 adds points only where the surface was not observed:
 
 1. **Symmetry plane** z = z₀, estimated from the partial itself: the candidate whose
-   mirror image best overlaps the observation (30th percentile of mirrored points'
-   nearest-neighbour distances — robust to the part that has no counterpart, such as a
-   side seen alone). Without symmetric evidence (residual above
+   mirror image best overlaps the observation (median of mirrored points' nearest-
+   neighbour distances, only points away from the candidate voting — robust to the part
+   that has no counterpart, such as a side seen alone). Without symmetric evidence (residual above
    ``symmetry_max_residual`` plus half the observed spacing) the plane starts half a
    typical width inward from the seen side and the body fit places it.
 2. **Parametric body** (:mod:`._body`): roof line, cross-section, width, ends and wheels
