@@ -7,7 +7,7 @@ import pytest
 
 from zvec_core.complete import IdentityCompleter, get_completer
 from zvec_core.complete._body import thin
-from zvec_core.complete._prior import observed_spacing, symmetry_plane
+from zvec_core.complete._prior import conform, observed_spacing, symmetry_plane
 from zvec_core.config import CompleteConfig, PriorConfig, load_config
 from zvec_core.errors import ConfigError
 from zvec_core.metrics import chamfer_l1_genpc
@@ -70,3 +70,62 @@ def test_thinning_keeps_one_point_per_voxel(rng):
 def test_bad_complete_config():
     with pytest.raises(ConfigError, match="backend"):
         load_config(CompleteConfig, {"backend": "magic"})
+
+
+def _sphere(n: int, radius: float = 1.0) -> np.ndarray:
+    """Fibonacci points on a sphere (even, deterministic)."""
+    i = np.arange(n) + 0.5
+    y = 1 - 2 * i / n
+    r = np.sqrt(1 - y**2)
+    a = np.pi * (3 - np.sqrt(5)) * i
+    return radius * np.c_[r * np.cos(a), y, r * np.sin(a)]
+
+
+def test_conform_moves_a_fitted_surface_onto_the_observed_one():
+    # the "fit" is a unit sphere, the observation a sphere 2 % larger seen on one side:
+    # samples there move out to it along their normals, those far from it stay put
+    # (PCA normals carry arbitrary signs, so this also checks the sign handling)
+    skin = _sphere(20000)
+    seen = _sphere(8000, 1.02)
+    seen = seen[seen[:, 0] > 0]
+    out = conform(skin, skin, seen, sigma=0.05, cap=0.05)
+    r = np.linalg.norm(out, axis=1)
+    inner = skin[:, 0] > 0.3
+    np.testing.assert_allclose(r[inner], 1.02, atol=2e-3)
+    far = skin[:, 0] < -0.2  # beyond 3σ of every observed point
+    np.testing.assert_array_equal(out[far], skin[far])
+    # only along the normal: directions are unchanged
+    np.testing.assert_allclose(out / r[:, None], skin, atol=1e-3)
+
+
+def test_conform_ignores_points_beyond_the_cap_and_keeps_subsets_in_place(rng):
+    g = np.arange(0, 1, 0.01)
+    xx, yy = np.meshgrid(g, g)
+    skin = np.c_[xx.ravel(), yy.ravel(), np.zeros(xx.size)]
+    clutter = np.c_[rng.random((500, 2)), np.full(500, 0.2)]  # 0.2 off the plane
+    np.testing.assert_array_equal(conform(skin, skin, clutter, sigma=0.03, cap=0.05), skin)
+    lifted = skin[skin[:, 0] < 0.5] + [0, 0, 0.01]
+    part = skin[::7]  # the points moved may be any subset of the skin
+    out = conform(part, skin, np.r_[lifted, clutter], sigma=0.03, cap=0.05)
+    np.testing.assert_array_equal(out[:, :2], part[:, :2])
+    deep = part[:, 0] < 0.4
+    np.testing.assert_allclose(out[deep, 2], 0.01, rtol=0.05)
+    np.testing.assert_array_equal(out[part[:, 0] > 0.6, 2], 0.0)
+    assert np.all((out[:, 2] >= 0) & (out[:, 2] <= 0.0101))  # in between at the border
+
+
+def test_conform_brings_generated_points_nearer_the_true_surface():
+    pv = make_partial_vehicle(1, view="side", points=8000)
+    canonical, t = normalize(pv.points)
+    ground = float(t.forward(pv.center[None])[0, 1])
+    truth = t.forward(pv.surface)
+    from scipy.spatial import cKDTree
+
+    err = {}
+    for on in (False, True):
+        out = get_completer(CompleteConfig(prior=PriorConfig(conform=on, symmetry=False))).complete(
+            canonical, ground=ground)
+        gen = out.points[out.generated]
+        near = cKDTree(canonical).query(gen, k=1)[0] < 0.03  # where the observation is close
+        err[on] = cKDTree(truth).query(gen[near], k=1)[0].mean()
+    assert err[True] < 0.8 * err[False]

@@ -19,6 +19,11 @@ adds points only where the surface was not observed:
    uncovered, at the observed spacing — but never sparser than a surface of
    ``target_points`` (a 1 % subsample is completed as densely as the whole scan) nor
    denser than one of ``max_points``.
+5. **Conforming** (:func:`conform`): body samples near the observation (and its mirror
+   image) move along their normal by the offset the observed points show from the body
+   there, fading with distance (Gaussian, σ = ``conform_sigma`` observed spacings): the
+   fill follows the real surface where the body model is only close to it, and the seam
+   between observed and generated points closes.
 
 Limits: the body has no mirrors, handles or wheel-arch gaps; the width of a vehicle
 seen from one side only is a prior (length and height ratios, about ±5 %); the roof line
@@ -100,6 +105,56 @@ def _width_prior_plane(points: np.ndarray) -> float:
     return float(lo + half) if near_lo >= near_hi else float(hi - half)
 
 
+def surface_normals(points: np.ndarray, which: np.ndarray | None = None, k: int = 10,
+                    tree: cKDTree | None = None) -> np.ndarray:
+    """Unit normals (unsigned) of a sampled surface at ``points[which]`` (all when None):
+    the smallest principal axis of each one's ``k`` nearest neighbours."""
+    tree = tree or cKDTree(points)
+    at = points if which is None else points[which]
+    _, nb = tree.query(at, k=min(k, len(points)))
+    q = points[nb] - points[nb].mean(axis=1, keepdims=True)
+    _, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))
+    return vec[:, :, 0]
+
+
+def conform(points: np.ndarray, skin: np.ndarray, anchors: np.ndarray, *, sigma: float,
+            cap: float, k: int = 12, shrink: float = 0.2) -> np.ndarray:
+    """Move samples of a fitted surface along its normal onto the surface the observation
+    shows nearby.
+
+    ``skin`` samples the fitted surface densely enough for normals (``points`` lie on it,
+    typically a subset); each anchor (an observed point) measures its offset from the
+    skin along the skin's normal, and anchors more than ``cap`` off it do not count
+    (details the surface lacks: mirrors, clutter). A point moves along the normal of its
+    nearest skin sample by the Gaussian-weighted (σ = ``sigma``) mean offset of its ``k``
+    nearest anchors within 3σ, shrunk towards zero where they are few (a weight
+    ``shrink`` of zero offset), so that away from the observation the fitted surface
+    stays as it is. Normals are unsigned: each anchor's offset is read against the
+    point's normal turned to agree with the anchor's.
+    """
+    if len(points) == 0 or len(anchors) == 0 or len(skin) < 3:
+        return points
+    skin_tree = cKDTree(skin)
+    _, at = skin_tree.query(anchors, k=1)
+    _, own = skin_tree.query(points, k=1)
+    used, inverse = np.unique(np.r_[at, own], return_inverse=True)
+    normal = surface_normals(skin, used, tree=skin_tree)
+    a_normal, p_normal = normal[inverse[:len(at)]], normal[inverse[len(at):]]
+    offset = np.einsum("ij,ij->i", anchors - skin[at], a_normal)
+    ok = np.abs(offset) <= cap
+    anchors, offset, a_normal = anchors[ok], offset[ok], a_normal[ok]
+    if len(anchors) == 0:
+        return points
+    d, idx = cKDTree(anchors).query(points, k=min(k, len(anchors)), distance_upper_bound=3 * sigma)
+    d, idx = d.reshape(len(points), -1), idx.reshape(len(points), -1)
+    near = np.isfinite(d)
+    idx = np.where(near, idx, 0)
+    w = np.where(near, np.exp(-(d / sigma) ** 2), 0.0)
+    agree = np.sign(np.einsum("nki,ni->nk", a_normal[idx], p_normal))
+    shift = np.sum(w * agree * offset[idx], axis=1) / (w.sum(axis=1) + shrink)
+    return points + shift[:, None] * p_normal
+
+
 class PriorCompleter:
     name = "prior"
 
@@ -147,12 +202,20 @@ class PriorCompleter:
             mirrored = m[~np.isfinite(d)]
             generated.append(mirrored)
         if body is not None:
-            surf = body.sample(spacing)
-            d, _ = tree.query(surf, k=1, distance_upper_bound=cover)
-            surf = surf[~np.isfinite(d)]
+            skin = body.sample(spacing)
+            d, _ = tree.query(skin, k=1, distance_upper_bound=cover)
+            surf = skin[~np.isfinite(d)]
             if len(mirrored) and len(surf):
                 dm, _ = cKDTree(mirrored).query(surf, k=1, distance_upper_bound=cover)
                 surf = surf[~np.isfinite(dm)]
+            if cfg.conform and len(surf):
+                sigma = min(cfg.conform_sigma * max(observed, spacing), cfg.conform_max_sigma)
+                anchors = thin(p, sigma / 3)
+                if cfg.symmetry:
+                    mirror = anchors.copy()
+                    mirror[:, 2] = 2 * z0 - mirror[:, 2]
+                    anchors = np.concatenate([anchors, mirror])
+                surf = conform(surf, skin, anchors, sigma=sigma, cap=cfg.conform_cap)
             generated.append(surf)
         gen = np.concatenate(generated) if generated else np.zeros((0, 3))
         gen = thin(gen, spacing)
