@@ -7,7 +7,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from zvec_core.complete import get_completer
-from zvec_core.complete._body import K, _NAMES, Body, _batch, _far_end_prior, _Objective, _pack, end_seen, fit_body
+from zvec_core.complete._body import (K, _NAMES, Body, _batch, _far_end_prior, _Objective, _pack, end_seen,
+                                      far_wheel_length, fit_body)
 from zvec_core.complete._prior import observed_spacing
 
 
@@ -146,6 +147,40 @@ def test_far_end_prior_gives_a_hidden_front_a_bonnet():
     low[:3] = 0.6
     _, mask = _far_end_prior(low, central, measured, ground, height, {-1: True, 1: False})
     assert not mask.any()
+
+
+def test_far_wheel_gives_the_length_of_a_vehicle_seen_from_one_end(rng):
+    body = _car()
+    pts = body.sample(0.004)
+    ground, height, r = body.ground, body.height, body.wheel_radius
+    rear_axle = body.wheels()[0][0][0]
+    # the front seen; of the rear only the near half of the tyres' bottoms (through gaps)
+    tyre = (pts[:, 1] < ground + 0.5 * r) & (pts[:, 0] > rear_axle) & (pts[:, 0] < rear_axle + r)
+    front = pts[pts[:, 0] > -0.05]
+    seen = np.r_[front, pts[tyre]]
+    assert end_seen(seen, ground, height, 1) and not end_seen(seen, ground, height, -1)
+    est = far_wheel_length(seen, ground, height, seen[:, 0].max(), -1)
+    assert est == pytest.approx(body.length, rel=0.01)
+    fitted, _ = fit_body(seen, 0.0, True, ground=ground)
+    assert fitted.length == pytest.approx(body.length, rel=0.02)
+    # no tyre beyond mid-length: no estimate (the length then comes from the width)
+    assert far_wheel_length(front, ground, height, seen[:, 0].max(), -1) is None
+    # floor left over under the whole vehicle is not a tyre: it would make it too short
+    floor = np.c_[rng.uniform(-0.5, 0.5, 300), np.full(300, ground + 0.005), rng.uniform(-0.15, 0.15, 300)]
+    assert far_wheel_length(np.r_[front, floor], ground, height, seen[:, 0].max(), -1) is None
+
+
+@pytest.mark.parametrize("seed", [0, 4, 8])
+def test_aisle_views_get_their_hidden_end_at_the_true_length(seed):
+    from zvec_core.normalize import normalize
+    from zvec_core.synth import make_partial_vehicle
+
+    pv = make_partial_vehicle(seed, view="aisle", points=20000)
+    canonical, t = normalize(pv.points)
+    out = get_completer().complete(canonical, ground=float(t.forward(pv.center[None])[0, 1]))
+    true_length = np.ptp(t.forward(pv.surface)[:, 0])
+    assert out.info["length"] == pytest.approx(true_length, rel=0.02)
+    assert out.info["length_from"] == "far wheel"
 
 
 @pytest.mark.parametrize("shape", ["plane", "line", "blob"])

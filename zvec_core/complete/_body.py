@@ -20,7 +20,9 @@ the cross-section's centre, ``r (1 − 1/ρ)`` with ρ the super-ellipse's homog
 radius, and the axial distance to the end caps. Shape parameters are fitted with
 :func:`scipy.optimize.least_squares` (soft-L1 loss: wheels, mirrors and noise are
 outliers to the body), with first-difference smoothing of the roof line and weak priors
-for what the view cannot constrain (the width of a vehicle seen from one side).
+for what the view cannot constrain (the width of a vehicle seen from one side). The
+length of a vehicle seen from one end comes from its far wheel where a tyre shows
+(:func:`far_wheel_length`), otherwise from a typical length / width ratio.
 """
 
 from __future__ import annotations
@@ -301,6 +303,30 @@ def _unpack(v: np.ndarray, template: Body) -> Body:
                    tops=tuple(float(t) for t in v[len(_NAMES):]))
 
 
+def far_wheel_length(points: np.ndarray, ground: float, height: float, x_seen: float, direction: int,
+                     min_points: int = 3) -> float | None:
+    """Length of a vehicle seen from one end, from the far wheel, or None.
+
+    Seen from one end (an aisle), the far tyres show through the gaps between parked
+    vehicles at the bottom, their near side first: below 0.4 r above the ground a tyre
+    spans its axle ± 0.8 r, so the nearest such points beyond mid-length put the far axle
+    0.8 r behind them, and the far axle lies (1 + wheelbase) / 2 of the length from the
+    seen end (wheelbase / length about 0.58–0.62 for cars, vans and pickups alike, e.g. Golf
+    2.64/4.28 m, Passat 2.79/4.77 m, Transit Custom 2.93/4.97 m: ±1.3 % of the length,
+    against ±12 % for the length from the width). ``direction``: +1 if the hidden end is
+    at larger x. None without ``min_points`` such points or when the length would be
+    shorter than the observation or over 1.4 × it (clutter, not a tyre)."""
+    r = WHEEL_RADIUS * height
+    low = points[points[:, 1] < ground + 0.4 * r]
+    t = direction * (low[:, 0] - x_seen)  # distance from the seen end
+    span = float(np.ptp(points[:, 0]))
+    far = t[t > 0.5 * span]
+    if len(far) < min_points:
+        return None
+    length = (float(np.percentile(far, 5)) + 0.8 * r) / ((1 + WHEELBASE) / 2)
+    return length if span <= length <= 1.4 * span else None
+
+
 def end_seen(points: np.ndarray, ground: float, height: float, end: int, depth: float = 0.03) -> bool:
     """Whether an end face was observed: its extreme slice holds a share of the points,
     reaches down to bumper height and spans a fifth of the height (bumper to bonnet; a
@@ -342,7 +368,14 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     # unseen ends: extend to a typical length for the width (the missing end is hidden)
     seen = {e: end_seen(points, ground, height, e) for e in (-1, 1)}
     length = max(x_hi - x_lo, 2 * half * LENGTH_PER_WIDTH)
+    length_from = "width"  # of an end never seen
+    if seen[-1] != seen[1]:  # one end seen: the far wheel, when it shows, gives the length
+        by_wheel = far_wheel_length(points, ground, height, x_hi if seen[1] else x_lo, -1 if seen[1] else 1)
+        if by_wheel is not None:
+            length, length_from = max(x_hi - x_lo, by_wheel), "far wheel"
     extra = length - (x_hi - x_lo)
+    if extra <= 0 or (seen[-1] and seen[1]):
+        length_from = "observed"
     x_r, x_f = x_lo, x_hi
     if extra > 0 and not (seen[-1] and seen[1]):
         if seen[1]:
@@ -423,7 +456,7 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     return fitted, {"body_residual_median": float(np.median(d)), "ends_seen": [seen[-1], seen[1]],
                     "fit_evaluations": int(res.nfev), "exponent": fitted.exponent,
                     "tumblehome": fitted.tumblehome, "half_width": fitted.half,
-                    "length": fitted.length}
+                    "length": fitted.length, "length_from": length_from}
 
 
 class _Objective:

@@ -11,8 +11,9 @@ adds points only where the surface was not observed:
    typical width inward from the seen side and the body fit places it.
 2. **Parametric body** (:mod:`._body`): roof line, cross-section, width, ends and wheels
    fitted to the observation by robust least squares, with the ground plane when the
-   pipeline knows it; ends never seen are extended to a typical length and a hidden
-   front gets a bonnet.
+   pipeline knows it; an end never seen is extended to the length the far wheel gives
+   (seen from one end, a tyre often shows through the gap beside the vehicle) or else a
+   typical length for the width, and a hidden front gets a bonnet.
 3. **Mirroring**: mirrored points that land where nothing was observed are kept; they
    carry the real shape of the far side (wheels, mirrors, details the body lacks).
 4. **Fusion**: body samples fill what the observation and its mirror image left
