@@ -142,10 +142,28 @@ def test_far_end_prior_gives_a_hidden_front_a_bonnet():
     prior, mask = _far_end_prior(tops, central, measured, ground, height, {-1: True, 1: False})
     assert mask[10:].all() and not mask[:10].any()
     assert prior[-1] == pytest.approx(0.62) and prior[12] == pytest.approx(1.0)
-    # a low seen end (a bonnet or a boot): nothing is assumed
+    # a low seen end (a bonnet or a boot) below a long roof: nothing is assumed
     low = tops.copy()
     low[:3] = 0.6
-    _, mask = _far_end_prior(low, central, measured, ground, height, {-1: True, 1: False})
+    central[:22] = True
+    _, mask = _far_end_prior(low, central, central.copy(), ground, height, {-1: True, 1: False})
+    assert not mask.any()
+
+
+def test_far_end_prior_lowers_the_end_behind_a_short_cabin():
+    ground, height = 0.0, 1.0
+    u = np.linspace(0, 1, K)
+    # seen from the −x end: a bonnet (low), a windscreen, and a roof over 15 % of the length
+    tops = np.interp(u, [0, 0.18, 0.3, 0.45, 1], [0.62, 0.62, 1.0, 1.0, 1.0])
+    central = u <= 0.45
+    prior, mask = _far_end_prior(tops, central, central.copy(), ground, height, {-1: True, 1: False})
+    assert mask[u > 0.45].all() and not mask[u <= 0.45].any()
+    assert np.allclose(prior[u > 0.6], 0.63)  # a deck: boot, bed or bonnet
+    assert np.all(np.diff(prior[u > 0.4]) <= 1e-12)  # dropping from the roof, not rising
+    # a long roof seen (an estate, SUV or van) carries on
+    long_roof = np.interp(u, [0, 0.18, 0.3, 0.75, 1], [0.62, 0.62, 1.0, 1.0, 1.0])
+    central = u <= 0.75
+    _, mask = _far_end_prior(long_roof, central, central.copy(), ground, height, {-1: True, 1: False})
     assert not mask.any()
 
 
@@ -161,10 +179,16 @@ def test_far_wheel_gives_the_length_of_a_vehicle_seen_from_one_end(rng):
     assert end_seen(seen, ground, height, 1) and not end_seen(seen, ground, height, -1)
     est = far_wheel_length(seen, ground, height, seen[:, 0].max(), -1)
     assert est == pytest.approx(body.length, rel=0.01)
-    fitted, _ = fit_body(seen, 0.0, True, ground=ground)
+    fitted, info = fit_body(seen, 0.0, True, ground=ground)
     assert fitted.length == pytest.approx(body.length, rel=0.02)
-    # no tyre beyond mid-length: no estimate (the length then comes from the width)
+    assert info["length_from"] == "far wheel" and fitted.caps == (True, True)  # placed: closed
+    # no tyre beyond mid-length: no estimate (the length then comes from the width, and
+    # the end the width guessed stays open)
     assert far_wheel_length(front, ground, height, seen[:, 0].max(), -1) is None
+    # (the cut at −0.05 would read as an end face; keep only its upper body, as a scanner would)
+    nose = front[(front[:, 0] > 0) | (front[:, 1] > ground + 0.7 * height)]
+    guessed, info = fit_body(nose, 0.0, True, ground=ground)
+    assert info["length_from"] == "width" and guessed.caps == (False, True)
     # floor left over under the whole vehicle is not a tyre: it would make it too short
     floor = np.c_[rng.uniform(-0.5, 0.5, 300), np.full(300, ground + 0.005), rng.uniform(-0.15, 0.15, 300)]
     assert far_wheel_length(np.r_[front, floor], ground, height, seen[:, 0].max(), -1) is None

@@ -450,8 +450,12 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
                         # the 60-vehicle benchmark F@5 cm 0.866 vs 0.858, KL at 1 % 2.1 vs 2.5
                         ftol=1e-4, xtol=1e-4, tr_solver="lsmr", x_scale="jac")
     fitted = _unpack(res.x, body)
-    # an end never seen stays open: its length is a guess, a wrong cap costs more than none
-    fitted = replace(fitted, wheel_x=_wheel_positions(points, fitted), caps=(seen[-1], seen[1]))
+    # an end never seen stays open when its length is a guess from the width (a wrong cap
+    # costs more than none), and is closed when the far wheel placed it (aisle views, 60-
+    # vehicle benchmark: CD-L1 0.041 → 0.037 m)
+    placed = length_from == "far wheel"
+    fitted = replace(fitted, wheel_x=_wheel_positions(points, fitted),
+                     caps=(seen[-1] or placed, seen[1] or placed))
     d = fitted.distance(p)
     return fitted, {"body_residual_median": float(np.median(d)), "ends_seen": [seen[-1], seen[1]],
                     "fit_evaluations": int(res.nfev), "exponent": fitted.exponent,
@@ -506,13 +510,19 @@ def _far_end_prior(tops: np.ndarray, central: np.ndarray, measured: np.ndarray, 
                    height: float, seen: dict) -> tuple[np.ndarray, np.ndarray]:
     """Roof line for the knots of an end whose roof was never seen.
 
-    When the seen end is tall (≥ 0.85 of the height: the upright rear of a van, SUV or
-    hatchback), the hidden end is a front: a bonnet at 0.62 of the height over the last
-    18 % of the length and a windscreen rising over the next 14 % (typical proportions of
-    cars: bonnet 0.55–0.66 of the height over 16–22 % of the length). Otherwise nothing
-    is assumed and the seen roof line carries on. Where a knot's slice was measured (the
-    bonnet's or the wings' edges), its measured top is a lower bound. Returns (prior
-    heights, which knots)."""
+    * When the seen end is tall (≥ 0.85 of the height: the upright rear of a van, SUV or
+      hatchback), the hidden end is a front: a bonnet at 0.62 of the height over the last
+      18 % of the length and a windscreen rising over the next 14 % (typical proportions
+      of cars: bonnet 0.55–0.66 of the height over 16–22 % of the length).
+    * When the seen end is low and the roof's top (≥ 0.9 of the height) was measured
+      over less than 35 % of the length, the cabin is short — a saloon's or a pickup's (roof
+      about 0.25–0.3 of the length; hatchbacks, SUVs and vans 0.4–0.75): past the roof's
+      end the line drops over 12 % of the length to a deck at 0.63 of the height and stays
+      there, whichever the hidden end is — a boot (≈ 0.7), a bed (≈ 0.56) or a bonnet
+      (≈ 0.62). (A longer roof seen carries on: an estate, hatchback, SUV or van.)
+
+    Where a knot's slice was measured (the bonnet's or the wings' edges), its measured
+    top is a lower bound. Returns (prior heights, which knots)."""
     k = len(tops)
     mask = np.zeros(k, bool)
     prior = tops.copy()
@@ -522,17 +532,28 @@ def _far_end_prior(tops: np.ndarray, central: np.ndarray, measured: np.ndarray, 
     roof = float(np.max(tops[central]))
     u = np.linspace(0, 1, k)
     idx = np.flatnonzero(central)
+    # the roof's top as far as any slice saw it (off-centre too: a sparse scan's slices
+    # rarely hold enough points near the centre line)
+    top_knots = np.flatnonzero(measured & (tops >= ground + 0.9 * height))
+    short_cabin = len(top_knots) > 0 and u[top_knots[-1]] - u[top_knots[0]] < 0.35
     for hidden, dist in ((1, 1 - u), (-1, u)):
         # the hidden end is at +x (index k−1) when the roof is seen only towards −x
         run = np.arange(last + 1, k) if hidden > 0 else np.arange(0, first)
         if len(run) < 2 or seen[hidden]:
             continue
         seen_end_top = float(np.max(tops[idx[:3]] if hidden > 0 else tops[idx[-3:]]))
-        if seen_end_top < ground + 0.85 * height:
+        if seen_end_top >= ground + 0.85 * height:
+            bonnet = ground + 0.62 * height
+            shape = np.where(dist < 0.18, bonnet,
+                             np.where(dist < 0.32, bonnet + (roof - bonnet) * (dist - 0.18) / 0.14, roof))
+        elif short_cabin:
+            end = u[top_knots[-1]] if hidden > 0 else u[top_knots[0]]
+            beyond = (u - end) * hidden  # from the roof's end towards the hidden end
+            deck = ground + 0.63 * height
+            shape = np.where(beyond < 0.12, roof + (deck - roof) * beyond / 0.12, deck)
+            run = np.flatnonzero(beyond > 0)
+        else:
             continue
-        bonnet = ground + 0.62 * height
-        shape = np.where(dist < 0.18, bonnet,
-                         np.where(dist < 0.32, bonnet + (roof - bonnet) * (dist - 0.18) / 0.14, roof))
         shape = np.where(measured, np.maximum(shape, tops), shape)
         prior[run] = shape[run]
         mask[run] = True
