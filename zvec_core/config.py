@@ -201,7 +201,7 @@ class PriorConfig(_Stage):
         "evaluation sample of a sparse input's completion is as even as a dense one's)",
     )
     conform: bool = Field(True, description="move body samples along their normal onto the surface the nearby observation shows")
-    conform_sigma: float = Field(5.0, gt=0, description="reach of an observed point's pull, in observed spacings (Gaussian σ)")
+    conform_sigma: float = Field(5.0, gt=0, description="reach of an observed point's pull (Gaussian σ), in point spacings (the larger of observed and generated)")
     conform_max_sigma: float = Field(0.05, gt=0, description="canonical units; the most that reach may be")
     conform_cap: float = Field(0.03, gt=0, description="canonical units; observed points farther off the body do not pull (mirrors, clutter)")
     fit_iterations: int = Field(20, ge=1, description="most least-squares evaluations of the body fit")

@@ -365,7 +365,7 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     half = max(half, 1e-3)
     if not symmetric:  # one side seen: the width is a prior from length and height
         half = max(half, 0.25 * ((x_hi - x_lo) / LENGTH_PER_WIDTH + height / HEIGHT_PER_WIDTH))
-    # unseen ends: extend to a typical length for the width (the missing end is hidden)
+    # unseen ends: extend to the length the far wheel gives, else a typical one for the width
     seen = {e: end_seen(points, ground, height, e) for e in (-1, 1)}
     length = max(x_hi - x_lo, 2 * half * LENGTH_PER_WIDTH)
     length_from = "width"  # of an end never seen
@@ -451,8 +451,8 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
                         ftol=1e-4, xtol=1e-4, tr_solver="lsmr", x_scale="jac")
     fitted = _unpack(res.x, body)
     # an end never seen stays open when its length is a guess from the width (a wrong cap
-    # costs more than none), and is closed when the far wheel placed it (aisle views, 60-
-    # vehicle benchmark: CD-L1 0.041 → 0.037 m)
+    # costs more than none), and is closed when the far wheel placed it (aisle views of
+    # the completion benchmark: CD-L1 0.041 → 0.037 m)
     placed = length_from == "far wheel"
     fitted = replace(fitted, wheel_x=_wheel_positions(points, fitted),
                      caps=(seen[-1] or placed, seen[1] or placed))
@@ -518,8 +518,9 @@ def _far_end_prior(tops: np.ndarray, central: np.ndarray, measured: np.ndarray, 
       over less than 35 % of the length, the cabin is short — a saloon's or a pickup's (roof
       about 0.25–0.3 of the length; hatchbacks, SUVs and vans 0.4–0.75): past the roof's
       end the line drops over 12 % of the length to a deck at 0.63 of the height and stays
-      there, whichever the hidden end is — a boot (≈ 0.7), a bed (≈ 0.56) or a bonnet
-      (≈ 0.62). (A longer roof seen carries on: an estate, hatchback, SUV or van.)
+      there, whichever the hidden end is — a boot (≈ 0.7), a pickup's bed (0.56 in our
+      generator, about 0.7 on real ones) or a bonnet (≈ 0.62). (A longer roof seen
+      carries on: an estate, hatchback, SUV or van.)
 
     Where a knot's slice was measured (the bonnet's or the wings' edges), its measured
     top is a lower bound. Returns (prior heights, which knots)."""

@@ -12,8 +12,9 @@ adds points only where the surface was not observed:
 2. **Parametric body** (:mod:`._body`): roof line, cross-section, width, ends and wheels
    fitted to the observation by robust least squares, with the ground plane when the
    pipeline knows it; an end never seen is extended to the length the far wheel gives
-   (seen from one end, a tyre often shows through the gap beside the vehicle) or else a
-   typical length for the width, and a hidden front gets a bonnet.
+   (seen from one end, a tyre often shows through the gap beside the vehicle; the end is
+   then closed) or else a typical length for the width (left open); a hidden front gets
+   a bonnet, the hidden end behind a short cabin a deck.
 3. **Mirroring**: mirrored points that land where nothing was observed are kept; they
    carry the real shape of the far side (wheels, mirrors, details the body lacks).
 4. **Fusion**: body samples fill what the observation and its mirror image left
@@ -22,7 +23,8 @@ adds points only where the surface was not observed:
    denser than one of ``max_points``.
 5. **Conforming** (:func:`conform`): body samples near the observation (and its mirror
    image) move along their normal by the offset the observed points show from the body
-   there, fading with distance (Gaussian, σ = ``conform_sigma`` observed spacings): the
+   there, fading with distance (Gaussian, σ = ``conform_sigma`` × the larger of the
+   observed and generated spacings): the
    fill follows the real surface where the body model is only close to it, and the seam
    between observed and generated points closes.
 
