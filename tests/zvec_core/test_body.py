@@ -192,6 +192,17 @@ def test_far_wheel_gives_the_length_of_a_vehicle_seen_from_one_end(rng):
     # floor left over under the whole vehicle is not a tyre: it would make it too short
     floor = np.c_[rng.uniform(-0.5, 0.5, 300), np.full(300, ground + 0.005), rng.uniform(-0.15, 0.15, 300)]
     assert far_wheel_length(np.r_[front, floor], ground, height, seen[:, 0].max(), -1) is None
+    # nor is a wheel stop across the bay beyond the hidden end (taken for a tyre, it would
+    # make the vehicle 30 % too long): tyres stand at the sides, so given the plane and
+    # the width the estimate is refused rather than wrong
+    stop = np.c_[rng.uniform(-0.56, -0.52, 300), rng.uniform(ground, ground + 0.02, 300),
+                 rng.uniform(-0.15, 0.15, 300)]
+    x_seen = seen[:, 0].max()
+    assert far_wheel_length(np.r_[front, stop], ground, height, x_seen, -1) > 1.25 * body.length  # blind
+    for cloud in (np.r_[front, stop], np.r_[seen, stop]):
+        assert far_wheel_length(cloud, ground, height, x_seen, -1, z0=0.0, half=body.half) is None
+    # the tyres alone, at the sides: the same length as without the plane and width
+    assert far_wheel_length(seen, ground, height, x_seen, -1, z0=0.0, half=body.half) == pytest.approx(est)
 
 
 @pytest.mark.parametrize("seed", [0, 4, 8])

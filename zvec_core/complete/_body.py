@@ -304,7 +304,7 @@ def _unpack(v: np.ndarray, template: Body) -> Body:
 
 
 def far_wheel_length(points: np.ndarray, ground: float, height: float, x_seen: float, direction: int,
-                     min_points: int = 3) -> float | None:
+                     z0: float | None = None, half: float | None = None, min_points: int = 3) -> float | None:
     """Length of a vehicle seen from one end, from the far wheel, or None.
 
     Seen from one end (an aisle), the far tyres show through the gaps between parked
@@ -314,13 +314,22 @@ def far_wheel_length(points: np.ndarray, ground: float, height: float, x_seen: f
     seen end (wheelbase / length about 0.58–0.62 for cars, vans and pickups alike, e.g. Golf
     2.64/4.28 m, Passat 2.79/4.77 m, Transit Custom 2.93/4.97 m: ±1.3 % of the length,
     against ±12 % for the length from the width). ``direction``: +1 if the hidden end is
-    at larger x. None without ``min_points`` such points or when the length would be
-    shorter than the observation or over 1.4 × it (clutter, not a tyre)."""
+    at larger x. With the symmetry plane ``z0`` and half-width ``half``, tyres must stand
+    at the sides: low points in the middle half of the width (a wheel stop, a kerb, floor
+    left over — under a vehicle the floor is hidden) refuse the estimate when they are as
+    many as half the outer ones. None without ``min_points`` such points or when the
+    length would be shorter than the observation or over 1.4 × it (clutter, not a tyre)."""
     r = WHEEL_RADIUS * height
     low = points[points[:, 1] < ground + 0.4 * r]
     t = direction * (low[:, 0] - x_seen)  # distance from the seen end
     span = float(np.ptp(points[:, 0]))
-    far = t[t > 0.5 * span]
+    beyond = t > 0.5 * span
+    far = t[beyond]
+    if z0 is not None and half is not None:
+        middle = np.abs(low[beyond, 2] - z0) < 0.5 * half
+        if middle.sum() >= max(min_points, 0.5 * (~middle).sum()):
+            return None
+        far = far[~middle]
     if len(far) < min_points:
         return None
     length = (float(np.percentile(far, 5)) + 0.8 * r) / ((1 + WHEELBASE) / 2)
@@ -370,7 +379,8 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     length = max(x_hi - x_lo, 2 * half * LENGTH_PER_WIDTH)
     length_from = "width"  # of an end never seen
     if seen[-1] != seen[1]:  # one end seen: the far wheel, when it shows, gives the length
-        by_wheel = far_wheel_length(points, ground, height, x_hi if seen[1] else x_lo, -1 if seen[1] else 1)
+        by_wheel = far_wheel_length(points, ground, height, x_hi if seen[1] else x_lo, -1 if seen[1] else 1,
+                                    z0=z0, half=half)
         if by_wheel is not None:
             length, length_from = max(x_hi - x_lo, by_wheel), "far wheel"
     extra = length - (x_hi - x_lo)
