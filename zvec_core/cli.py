@@ -517,6 +517,13 @@ def complete(
         write_cloud(canonical, PointCloud(done.points, attributes={"completed": done.generated.astype(np.uint8)}))
     console.print(f"[green]wrote[/] {out}: {len(cloud):,} observed + {len(gen):,} generated points "
                   f"({impl.name}, {time.perf_counter() - t0:.2f} s)")
+    info = done.info
+    if "length" in info:  # what the prior read: the numbers a user would check first
+        width_from = "prior: one side seen" if "symmetry" in info else "both sides"
+        length_from = {"far wheel": "from the far wheel", "width": "guessed from the width",
+                       "observed": "seen"}.get(info.get("length_from"), "")
+        console.print(f"  body: {info['length'] * t.scale:.2f} m long ({length_from}), "
+                      f"{2 * info['half_width'] * t.scale:.2f} m wide ({width_from})")
 
 
 @app.command("robustness")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -189,6 +190,9 @@ def test_complete_and_robustness_commands(tmp_path, capsys):
     assert flag.sum() > 500 and (flag == 0).sum() == len(orig)
     assert np.abs(done.world[flag == 0] - orig.world).max() < 1e-6  # observed points untouched
     assert set(done.attributes["intensity"][flag == 1]) == {900}
+    # it says what it made of the vehicle, in metres
+    body = re.search(r"body: ([\d.]+) m long \((.+?)\), ([\d.]+) m wide", stdout)
+    assert body and abs(float(body[1]) - pv.length) < 0.15 * pv.length and abs(float(body[3]) - pv.width) < 0.15 * pv.width
     # with the ground given (the vehicle stands at z = 0 + 100 m), nothing is generated below it
     code, _, _ = run_main(["complete", str(src), "--out", str(tmp_path / "g.laz"), "--ground", "100"], capsys)
     assert code == 0
