@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -60,52 +62,15 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
     for name in ("bev.png", "bev_instances.png"):
         (out_p / "figures" / name).write_bytes(store.get_bytes(seg_key, name))
     by_id = {v["id"]: v for v in vehicles}
-    restored, docs, used = [], [], np.zeros(len(scan), bool)
-    for inst in seg:
-        doc = {"id": inst["id"], "status": inst["status"], "reason": inst["reason"],
-               "n_points": inst["stats"]["n_points"], "score": inst["score"], "stats": inst["stats"],
-               "files": {}, "transform": None, "metrics": {}, "cache": None}
-        v = by_id.get(inst["id"])
-        if inst["status"] == "rejected" or v is None:
-            docs.append(doc)
-            continue
-        base = Path("instances") / str(inst["id"])
-        (out_p / base).mkdir(parents=True, exist_ok=True)
-        canon = store.get_cloud(v["canon_key"])
-        rows = store.get_array(v["canon_key"], "rows.npy")
-        partial = scan.subset(rows)
-        partial.attributes["point_index"] = partial.index.copy()
-        write_cloud(out_p / base / "partial.ply", partial)
-        write_cloud(out_p / base / "canonical_partial.ply", PointCloud(canon.xyz))
-        doc["files"] = {"partial": (base / "partial.ply").as_posix(),
-                        "canonical_partial": (base / "canonical_partial.ply").as_posix()}
-        if v.get("done_key") is None:
-            doc.update(status="failed", reason=v.get("error") or "completion failed", cache="miss")
-            docs.append(doc)
-            continue
-        rows, generated, transform, done = restore(store, v["canon_key"], v["done_key"])
-        used[rows] = True
-        restored.append(RestoredInstance(inst["id"], rows, generated))
-        gen_attrs = {"completed": done.attributes["generated"]}
-        write_cloud(out_p / base / "canonical_completed.ply", PointCloud(done.xyz, attributes=gen_attrs))
-        completed = PointCloud(np.concatenate([scan.xyz[rows], generated]), origin=scan.origin,
-                               attributes={"completed": np.r_[np.zeros(len(rows), np.uint8),
-                                                              np.ones(len(generated), np.uint8)]})
-        write_cloud(out_p / base / "completed.ply", completed)
-        picture = Path("figures") / f"vehicle_{inst['id']}.png"
-        save_vehicle(out_p / picture, done.xyz, done.attributes["generated"].astype(bool))
-        doc["files"].update(completed=(base / "completed.ply").as_posix(),
-                            canonical_completed=(base / "canonical_completed.ply").as_posix(),
-                            picture=picture.as_posix())
-        l1, l2 = chamfer(done.xyz, canon.xyz)
-        doc.update(status="completed", reason=None, transform=json.loads(transform.model_dump_json()),
-                   cache=v.get("cache", "miss"),
-                   metrics={"n_generated": int(done.attributes["generated"].sum()),
-                            "kl_vs_partial": kl_occupancy(canon.xyz, done.xyz),
-                            "chamfer_l1_vs_partial": l1, "chamfer_l2_vs_partial": l2,
-                            # on 16 384 even samples, GenPC's evaluation size (and 10× cheaper)
-                            **no_reference_metrics(uniform_resample(done.xyz)), "seconds": v.get("seconds")})
-        docs.append(doc)
+    # vehicles are written in threads (file reads and writes, KD-tree metrics and picture
+    # drawing release the GIL): at 10 M points this stage was a third of the run, serial
+    with ThreadPoolExecutor(max_workers=_WRITERS) as pool:
+        written = list(pool.map(lambda inst: _write_vehicle(store, out_p, scan, inst, by_id.get(inst["id"])), seg))
+    docs = [doc for doc, _ in written]
+    restored = [r for _, r in written if r is not None]
+    used = np.zeros(len(scan), bool)
+    for r in restored:
+        used[r.measured] = True
     removed = np.zeros(len(scan), bool)
     removed[outliers] = True
     # background: every point not removed as noise and not in a completed vehicle
@@ -135,6 +100,51 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
     return manifest
 
 
+def _write_vehicle(store: ArtifactStore, out_p: Path, scan: PointCloud, inst: dict,
+                   v: dict | None) -> tuple[dict, RestoredInstance | None]:
+    """One instance's files, picture and manifest entry; its restored points when completed."""
+    doc = {"id": inst["id"], "status": inst["status"], "reason": inst["reason"],
+           "n_points": inst["stats"]["n_points"], "score": inst["score"], "stats": inst["stats"],
+           "files": {}, "transform": None, "metrics": {}, "cache": None}
+    if inst["status"] == "rejected" or v is None:
+        return doc, None
+    base = Path("instances") / str(inst["id"])
+    (out_p / base).mkdir(parents=True, exist_ok=True)
+    canon = store.get_cloud(v["canon_key"])
+    rows = store.get_array(v["canon_key"], "rows.npy")
+    partial = scan.subset(rows)
+    partial.attributes["point_index"] = partial.index.copy()
+    write_cloud(out_p / base / "partial.ply", partial)
+    write_cloud(out_p / base / "canonical_partial.ply", PointCloud(canon.xyz))
+    doc["files"] = {"partial": (base / "partial.ply").as_posix(),
+                    "canonical_partial": (base / "canonical_partial.ply").as_posix()}
+    if v.get("done_key") is None:
+        doc.update(status="failed", reason=v.get("error") or "completion failed", cache="miss")
+        return doc, None
+    rows, generated, transform, done = restore(store, v["canon_key"], v["done_key"])
+    gen_attrs = {"completed": done.attributes["generated"]}
+    write_cloud(out_p / base / "canonical_completed.ply", PointCloud(done.xyz, attributes=gen_attrs))
+    completed = PointCloud(np.concatenate([scan.xyz[rows], generated]), origin=scan.origin,
+                           attributes={"completed": np.r_[np.zeros(len(rows), np.uint8),
+                                                          np.ones(len(generated), np.uint8)]})
+    write_cloud(out_p / base / "completed.ply", completed)
+    picture = Path("figures") / f"vehicle_{inst['id']}.png"
+    save_vehicle(out_p / picture, done.xyz, done.attributes["generated"].astype(bool))
+    doc["files"].update(completed=(base / "completed.ply").as_posix(),
+                        canonical_completed=(base / "canonical_completed.ply").as_posix(),
+                        picture=picture.as_posix())
+    l1, l2 = chamfer(done.xyz, canon.xyz)
+    doc.update(status="completed", reason=None, transform=json.loads(transform.model_dump_json()),
+               cache=v.get("cache", "miss"),
+               metrics={"n_generated": int(done.attributes["generated"].sum()),
+                        "kl_vs_partial": kl_occupancy(canon.xyz, done.xyz),
+                        "chamfer_l1_vs_partial": l1, "chamfer_l2_vs_partial": l2,
+                        # on 16 384 even samples, GenPC's evaluation size (and 10× cheaper)
+                        **no_reference_metrics(uniform_resample(done.xyz)), "seconds": v.get("seconds")})
+    return doc, RestoredInstance(inst["id"], rows, generated)
+
+
+_WRITERS = int(os.environ.get("ZVEC_WORKERS") or os.cpu_count() or 2)
 _STAMP = ".zvec-outputs.json"
 _VOLATILE = {"manifest.json", "report.html", _STAMP}
 _OUTPUTS_VERSION = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
