@@ -37,7 +37,7 @@ from tasks.stages import (
     segment_scan,
     stage_key,
 )
-from zvec_core.config import RunConfig
+from zvec_core.config import RunConfig, worker_threads
 from zvec_core.io import file_sha256, format_of
 from zvec_core.store import ArtifactStore
 
@@ -87,7 +87,7 @@ def complete_via_deployment(deployment: str, store: str, key: str, canon_key: st
 # One thread per core by default: in-process completions do not gain from more threads.
 # With fanout = "gpu-pool" the threads only wait on child runs: set ZVEC_WORKERS to at
 # least the number of GPUs so that every GPU gets work.
-WORKERS = int(os.environ.get("ZVEC_WORKERS") or os.cpu_count() or 2)
+WORKERS = worker_threads()
 
 
 @flow(name="scan", log_prints=True, task_runner=ThreadPoolTaskRunner(max_workers=WORKERS))

@@ -19,6 +19,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from .errors import ConfigError, FileAccessError
 
 
+def worker_threads() -> int:
+    """Threads for per-vehicle work in one process: ``ZVEC_WORKERS``, else one per core
+    (in-process completions gain nothing from more). Not part of any result."""
+    return int(os.environ.get("ZVEC_WORKERS") or os.cpu_count() or 2)
+
+
 class _Stage(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
