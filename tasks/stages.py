@@ -50,9 +50,10 @@ def _stage_modules(stage: str) -> tuple:
     if stage == "normalize":
         return (normalize_mod,)
     if stage == "complete":
+        from zvec_core import geometry
         from zvec_core.complete import _body, _prior
 
-        return (complete_mod, _prior, _body)
+        return (complete_mod, _prior, _body, geometry)
     return ()
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .geometry import pca_normals
+
 
 def instance_scores(predicted: list[np.ndarray], truth: np.ndarray, *,
                     domain: np.ndarray | None = None, iou_threshold: float = 0.5,
@@ -177,11 +179,7 @@ def surface_smoothness(points: np.ndarray, *, k: int = 16) -> float:
     """Mean |(p_i − μ_i) · n_i| with μ_i, n_i the centroid and normal (smallest principal
     axis) of p_i's k nearest neighbours (itself included)."""
     _, idx = _knn(points, k)
-    nb = points[idx]
-    mu = nb.mean(axis=1)
-    centred = nb - mu[:, None]
-    cov = np.einsum("nki,nkj->nij", centred, centred)
-    normals = np.linalg.eigh(cov)[1][:, :, 0]
+    normals, mu = pca_normals(points, idx)
     return float(np.mean(np.abs(np.einsum("ni,ni->n", points - mu, normals))))
 
 

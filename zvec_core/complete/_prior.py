@@ -24,9 +24,8 @@ adds points only where the surface was not observed:
 5. **Conforming** (:func:`conform`): body samples near the observation (and its mirror
    image) move along their normal by the offset the observed points show from the body
    there, fading with distance (Gaussian, σ = ``conform_sigma`` × the larger of the
-   observed and generated spacings): the
-   fill follows the real surface where the body model is only close to it, and the seam
-   between observed and generated points closes.
+   observed and generated spacings): the fill follows the real surface where the body
+   model is only close to it, and the seam between observed and generated points closes.
 
 Limits: the body has no mirrors, handles or wheel-arch gaps; the width of a vehicle
 seen from one side only is a prior (length and height ratios, about ±5 %); the roof line
@@ -43,6 +42,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..config import PriorConfig
+from ..geometry import pca_normals
 from . import Completion
 from ._body import fit_body, thin
 
@@ -115,9 +115,7 @@ def surface_normals(points: np.ndarray, which: np.ndarray | None = None, k: int 
     tree = tree or cKDTree(points)
     at = points if which is None else points[which]
     _, nb = tree.query(at, k=min(k, len(points)))
-    q = points[nb] - points[nb].mean(axis=1, keepdims=True)
-    _, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))
-    return vec[:, :, 0]
+    return pca_normals(points, nb)[0]
 
 
 def conform(points: np.ndarray, skin: np.ndarray, anchors: np.ndarray, *, sigma: float,
