@@ -519,7 +519,8 @@ def complete(
                   f"({impl.name}, {time.perf_counter() - t0:.2f} s)")
     info = done.info
     if "length" in info:  # what the prior read: the numbers a user would check first
-        width_from = "prior: one side seen" if "symmetry" in info else "both sides"
+        width_from = {"end faces": "one side and the end faces seen"}.get(
+            info.get("symmetry"), "prior: one side seen" if "symmetry" in info else "both sides")
         length_from = {"far wheel": "from the far wheel", "width": "guessed from the width",
                        "observed": "seen"}.get(info.get("length_from"), "")
         console.print(f"  body: {info['length'] * t.scale:.2f} m long ({length_from}), "

@@ -193,6 +193,9 @@ class PriorConfig(_Stage):
 
     symmetry: bool = Field(True, description="mirror observed points about the estimated symmetry plane")
     body: bool = Field(True, description="fit a parametric body and sample its unobserved surface")
+    end_faces: bool = Field(
+        True, description="a vehicle seen from one side: take the symmetry plane from its end faces where seen across"
+    )
     symmetry_max_residual: float = Field(
         0.01, gt=0, description="canonical units; accept a symmetry plane whose mirrored points lie this close"
     )

@@ -192,7 +192,8 @@ def test_complete_and_robustness_commands(tmp_path, capsys):
     assert set(done.attributes["intensity"][flag == 1]) == {900}
     # it says what it made of the vehicle, in metres
     body = re.search(r"body: ([\d.]+) m long \((.+?)\), ([\d.]+) m wide", stdout)
-    assert body and abs(float(body[1]) - pv.length) < 0.15 * pv.length and abs(float(body[3]) - pv.width) < 0.15 * pv.width
+    assert body and abs(float(body[1]) - pv.length) < 0.15 * pv.length and abs(float(body[3]) - pv.width) < 0.03 * pv.width
+    assert "(one side and the end faces seen)" in stdout
     # with the ground given (the vehicle stands at z = 0 + 100 m), nothing is generated below it
     code, _, _ = run_main(["complete", str(src), "--out", str(tmp_path / "g.laz"), "--ground", "100"], capsys)
     assert code == 0

@@ -7,7 +7,7 @@ import pytest
 
 from zvec_core.complete import IdentityCompleter, get_completer
 from zvec_core.complete._body import thin
-from zvec_core.complete._prior import conform, observed_spacing, symmetry_plane
+from zvec_core.complete._prior import conform, end_face_plane, observed_spacing, symmetry_plane
 from zvec_core.config import CompleteConfig, PriorConfig, load_config
 from zvec_core.errors import ConfigError
 from zvec_core.metrics import chamfer_l1_genpc
@@ -39,6 +39,38 @@ def test_symmetry_plane_of_a_symmetric_view(rng):
     # the true plane: the vehicle's centre line, in the canonical frame
     centre = t.forward(pv.center[None] + [0, 0, pv.height / 2])[0]
     assert z0 == pytest.approx(centre[2], abs=0.01) and residual < 0.01
+
+
+def test_end_face_plane_of_a_box_seen_from_one_side(rng):
+    # a 1 × 0.4 box seen from its z = −0.2 side: that flank and both end faces
+    flank = np.c_[rng.random(2000), 0.3 * rng.random(2000), np.full(2000, -0.2)]
+    faces = [np.c_[np.full(400, x), 0.3 * rng.random(400), rng.uniform(-0.2, 0.2, 400)] for x in (0.0, 1.0)]
+    assert end_face_plane(np.concatenate([flank, *faces])) == pytest.approx(0.0, abs=0.005)
+    # one face seen across, the other only on its near half: the first gives the plane
+    half = faces[1][faces[1][:, 2] < -0.05]
+    assert end_face_plane(np.concatenate([flank, faces[0], half])) == pytest.approx(0.0, abs=0.005)
+    # faces seen only on their near half, or a rounded nose that a thin slab cuts at its
+    # tip, say nothing
+    assert end_face_plane(np.concatenate([flank, faces[0][faces[0][:, 2] < 0], half])) is None
+    z = rng.uniform(-0.2, 0.2, 2000)
+    nose = np.c_[1 + 0.2 * np.sqrt(1 - (z / 0.2) ** 2), 0.3 * rng.random(2000), z]
+    assert end_face_plane(np.concatenate([flank, nose])) is None
+
+
+def test_a_side_view_takes_its_width_from_the_end_faces():
+    errors = {False: [], True: []}
+    for seed in (1, 5, 13):  # an SUV, a van and a pickup, each seen from one side
+        pv = make_partial_vehicle(seed, view="side", points=8000)
+        canonical, t = normalize(pv.points)
+        width = pv.width / t.scale
+        plane = t.forward(pv.center[None] + [0, 0, pv.height / 2])[0, 2]
+        assert end_face_plane(canonical) == pytest.approx(plane, abs=0.02 * width)
+        ground = float(t.forward(pv.center[None])[0, 1])
+        for on in (False, True):
+            out = get_completer(CompleteConfig(prior=PriorConfig(end_faces=on))).complete(canonical, ground=ground)
+            assert out.info["symmetry"] == ("end faces" if on else "fallback: width prior from the seen side")
+            errors[on].append(abs(2 * out.info["half_width"] / width - 1))
+    assert max(errors[True]) < 0.035 and np.mean(errors[True]) < 0.4 * np.mean(errors[False])
 
 
 def test_one_side_view_is_mirrored_to_the_far_side(side_view):

@@ -7,8 +7,10 @@ adds points only where the surface was not observed:
    mirror image best overlaps the observation (median of mirrored points' nearest-
    neighbour distances, only points away from the candidate voting — robust to the part
    that has no counterpart, such as a side seen alone). Without symmetric evidence (residual above
-   ``symmetry_max_residual`` plus half the observed spacing) the plane starts half a
-   typical width inward from the seen side and the body fit places it.
+   ``symmetry_max_residual`` plus half the observed spacing), a side seen alone takes the
+   plane from its end faces where they were seen across (:func:`end_face_plane`); else
+   the plane starts half a typical width inward from the seen side and the body fit
+   places it.
 2. **Parametric body** (:mod:`._body`): roof line, cross-section, width, ends and wheels
    fitted to the observation by robust least squares, with the ground plane when the
    pipeline knows it; an end never seen is extended to the length the far wheel gives
@@ -28,7 +30,8 @@ adds points only where the surface was not observed:
    model is only close to it, and the seam between observed and generated points closes.
 
 Limits: the body has no mirrors, handles or wheel-arch gaps; the width of a vehicle
-seen from one side only is a prior (length and height ratios, about ±5 %); the roof line
+seen from one side only, without an end face seen across, is a prior (length and height
+ratios, about ±5 %); the roof line
 of an end never seen is a guess (a bonnet when the seen end is upright, else the roof
 carried on).
 """
@@ -108,6 +111,36 @@ def _width_prior_plane(points: np.ndarray) -> float:
     return float(lo + half) if near_lo >= near_hi else float(hi - half)
 
 
+def end_face_plane(points: np.ndarray, *, depth: float = 0.004, min_points: int = 20,
+                   ) -> float | None:
+    """Symmetry plane of a vehicle seen from one side, from its end faces, or None.
+
+    Walking along one side, a scanner sees the bumpers head-on from beyond each end:
+    the thin slab at an end (``depth`` along X, ≈ 2 cm on a 5 m vehicle) is a face
+    symmetric about the plane, and its observed extremes across (Z) are its two edges;
+    the plane lies midway. Only a slab that reaches well past the middle counts (its
+    span at least 0.7 of a typical width, 0.41 × the length): a face seen only on its
+    near half, or a rounded nose that the slab cuts near its tip, says nothing. With two
+    such ends the wider-spanning one leads, the other averages in when they agree.
+    (Far edges are seen at grazing angles and read a little short: over 30 synthetic
+    side views the midpoint lies 0.5 % ± 0.3 % of the width towards the seen side.)
+    """
+    x = points[:, 0]
+    need = 0.7 * 2 * 0.205 * np.ptp(x)
+    found = []
+    for sel in (x < x.min() + depth, x > x.max() - depth):
+        z = points[sel, 2]
+        if len(z) >= min_points and np.ptp(z) >= need:
+            found.append((float(np.ptp(z)), float((z.min() + z.max()) / 2)))
+    if not found:
+        return None
+    found.sort(reverse=True)
+    z0 = found[0][1]
+    if len(found) == 2 and abs(found[1][1] - z0) < 0.02 * found[0][0]:
+        z0 = (z0 + found[1][1]) / 2
+    return z0
+
+
 def surface_normals(points: np.ndarray, which: np.ndarray | None = None, k: int = 10,
                     tree: cKDTree | None = None) -> np.ndarray:
     """Unit normals (unsigned) of a sampled surface at ``points[which]`` (all when None):
@@ -181,16 +214,23 @@ class PriorCompleter:
         z0, residual = symmetry_plane(p)
         # the residual of a sparse observation is at least about half its spacing
         symmetric = residual <= cfg.symmetry_max_residual + 0.5 * observed
+        # a clean mirror image (residual ≤ 0.5 % of the length) pins the plane; a rougher
+        # one only guides the body, whose two sides then place it
+        z0_weight = 5.0 * min(1.0, (0.005 / max(residual, 1e-9)) ** 2)
         if not symmetric:
-            z0 = _width_prior_plane(p)
-            info["symmetry"] = "fallback: width prior from the seen side"
+            by_ends = end_face_plane(p) if cfg.end_faces else None
+            if by_ends is not None:
+                # held like a clean mirror image (the side views score the same with
+                # weights from 0.3 to 20)
+                z0, symmetric, z0_weight = by_ends, True, 5.0
+                info["symmetry"] = "end faces"
+            else:
+                z0 = _width_prior_plane(p)
+                info["symmetry"] = "fallback: width prior from the seen side"
         body = None
         if cfg.body:
-            # a clean mirror image (residual ≤ 0.5 % of the length) pins the plane; a
-            # rougher one only guides the body, whose two sides then place it
             body, fit = fit_body(p, z0, symmetric, ground=ground, seed=cfg.seed,
-                                 max_evaluations=cfg.fit_iterations,
-                                 z0_weight=5.0 * min(1.0, (0.005 / max(residual, 1e-9)) ** 2))
+                                 max_evaluations=cfg.fit_iterations, z0_weight=z0_weight)
             info.update(fit)
             z0 = body.z0
         info.update(z0=z0, symmetry_residual=residual, spacing=spacing, observed_spacing=observed)
