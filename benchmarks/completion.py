@@ -17,6 +17,9 @@
 4. Robustness (paper Table 3) on the Waymo partials and on vehicles cut from a dense
    synthetic garage scan (≥ 30 k points each), with the protocol's own noise floor: two
    disjoint random halves of the same raw vehicle, each resampled, compared the same way.
+   For the garage vehicles also: the 1 % row with the floor given (as the pipeline
+   completes), and the true surface against completed(full) (what an exactly right
+   completion of the 1 % input would read).
 """
 
 from __future__ import annotations
@@ -133,11 +136,26 @@ def noise_floor(clouds, frame: NormalizeConfig | None = None, seed: int = 0) -> 
     return float(np.mean(kls))
 
 
-def garage_vehicles(k: int = 8) -> list[np.ndarray]:
-    g = make_garage(GarageConfig(seed=3, points=12_000_000, surface_density=20))
+def garage_vehicles(k: int = 8) -> tuple[list[np.ndarray], list[np.ndarray], tuple]:
+    """The k vehicles with most points (≥ 30 k) of a synthetic garage, their true outer
+    surfaces (1 500 samples per m²) and the floor plane (normal, d), in the scan's frame."""
+    g = make_garage(GarageConfig(seed=3, points=12_000_000, surface_density=1500))
     sizes = [(v["n_points"], v["id"]) for v in g.vehicles]
     ids = [i for n, i in sorted(sizes, reverse=True) if n >= 30_000][:k]
-    return [g.cloud.xyz[g.label == i] for i in ids]
+    floor = (np.asarray(g.planes["ground"]["normal"]), float(g.planes["ground"]["d"]))
+    return [g.cloud.xyz[g.label == i] for i in ids], [g.surfaces[i] for i in ids], floor
+
+
+def truth_floor(clouds, truths) -> float:
+    """KL of completed(full) against the vehicle's true surface, both resampled like the
+    completions: what a completion of the sparse input that were exactly right would read
+    in the last column."""
+    prior, kls = get_completer(), []
+    for pts, truth in zip(clouds, truths):
+        can, t = normalize(pts)
+        full = uniform_resample(prior.complete(can).points)
+        kls.append(kl_occupancy(full, uniform_resample(t.forward(truth))))
+    return float(np.mean(kls))
 
 
 def main() -> None:
@@ -154,10 +172,15 @@ def main() -> None:
         print(table)
         print("\n### Robustness, Waymo partials (KL, ↓)\n")
         print(robustness_table(clouds, WAYMO_FRAME))
-    cars = garage_vehicles()
+    cars, truths, floor = garage_vehicles()
     print(f"\n### Robustness, {len(cars)} vehicles cut from a 12 M-point synthetic garage "
           f"(≥ 30 k points each; KL, ↓)\n")
     print(robustness_table(cars))
+    given = robustness(get_completer(), cars, ratios=(0.01,), floors=[floor] * len(cars))[0.01]
+    print(f"\nwith the floor under each vehicle given, as the pipeline completes: 1 %, completed vs "
+          f"completed (full) KL {given['vs_completed_full']:.3f} (mean)")
+    print(f"\nthe true surface against completed(full), resampled alike: KL {truth_floor(cars, truths):.3f} "
+          f"(mean; what a completion of the 1 % input that were exactly right would read)")
 
 
 if __name__ == "__main__":

@@ -533,6 +533,10 @@ def robustness_cmd(
     up: str = typer.Option("z", help="Up axis of the inputs: z (scans) or y (the Waymo partials of GenPC)."),
     completer: str = typer.Option("prior", help="prior or none."),
     seed: int = typer.Option(0, help="Downsampling seed."),
+    ground: Optional[float] = typer.Option(
+        None, help="Height of the floor under the vehicles on the up axis, in the files' (world) "
+        "coordinates, e.g. for vehicles cut from one scan. Every completion then keeps to it, as in "
+        "the pipeline; estimated from each input's points when left out."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """Paper Table 3: downsample inputs to 50/25/10/5/1 %, complete, report KL divergences
@@ -542,10 +546,16 @@ def robustness_cmd(
     from .io import read_cloud
     from .robustness import robustness
 
+    if up not in ("z", "y"):
+        raise ConfigError(f"--up must be z or y, got {up!r}")
     impl = get_completer(load_config(CompleteConfig, {"backend": completer}))
-    clouds = [read_cloud(p).xyz for p in inputs]
+    read = [read_cloud(p) for p in inputs]
+    clouds = [c.xyz for c in read]
+    axis = 2 if up == "z" else 1
+    floors = None if ground is None else [(np.eye(3)[axis], ground - c.origin[axis]) for c in read]
     with console.status(f"[bold]completing {len(clouds)} inputs at 5 sparsity levels…", spinner="dots"):
-        res = robustness(impl, clouds, seed=seed, normalize_config=NormalizeConfig(input_frame=f"{up}_up"))
+        res = robustness(impl, clouds, seed=seed, normalize_config=NormalizeConfig(input_frame=f"{up}_up"),
+                         floors=floors)
     if as_json:
         typer.echo(json.dumps({str(k): v for k, v in res.items()}, indent=1))
         return

@@ -7,8 +7,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from zvec_core.complete import get_completer
-from zvec_core.complete._body import (K, _NAMES, Body, _batch, _far_end_prior, _Objective, _pack, end_seen,
-                                      far_wheel_length, fit_body)
+from zvec_core.complete._body import (K, _NAMES, Body, _batch, _far_end_prior, _Objective, _pack, _wheel_positions,
+                                      end_seen, far_wheel_length, fit_body)
 from zvec_core.complete._prior import observed_spacing
 
 
@@ -216,6 +216,66 @@ def test_aisle_views_get_their_hidden_end_at_the_true_length(seed):
     true_length = np.ptp(t.forward(pv.surface)[:, 0])
     assert out.info["length"] == pytest.approx(true_length, rel=0.02)
     assert out.info["length_from"] == "far wheel"
+
+
+def test_wheels_are_placed_on_the_arc_their_tread_shows(rng):
+    from dataclasses import replace
+
+    truth = replace(_car(), wheel_x=(-0.29, 0.31))  # 1 cm off the prior wheelbase each
+    pts = truth.sample(0.003)
+    pts = pts + rng.normal(scale=0.001, size=pts.shape)
+    guess = replace(truth, wheel_x=())
+    r = truth.wheel_radius
+    rear, front = truth.wheel_x
+    np.testing.assert_allclose(_wheel_positions(pts, guess), truth.wheel_x, atol=0.05 * r)
+    # seen from the front: of each tyre only the half facing it (the median of those
+    # points lies about half a radius forward of the axle)
+    half = pts[~((np.abs(pts[:, 0] - rear) < 1.3 * r) & (pts[:, 0] < rear))
+               & ~((np.abs(pts[:, 0] - front) < 1.3 * r) & (pts[:, 0] < front))]
+    np.testing.assert_allclose(_wheel_positions(half, guess), truth.wheel_x, atol=0.05 * r)
+    # no tyre seen: the prior wheelbase
+    high = pts[pts[:, 1] > truth.ground + 0.6 * r]
+    assert _wheel_positions(high, guess) == pytest.approx((-0.3, 0.3))
+
+
+def test_moving_an_end_leaves_the_roof_line_where_it_was_measured():
+    from dataclasses import replace
+
+    body = _car()
+    pinned = replace(body, knots_x=(body.x_r, body.x_f))
+    x = np.linspace(-0.45, 0.45, 50)
+    np.testing.assert_allclose(pinned.top(pinned.u(x)), body.top(body.u(x)))
+    longer = replace(pinned, x_r=body.x_r - 0.05)  # the rear moved out: the cabin stays put
+    np.testing.assert_allclose(longer.top(longer.u(x)), body.top(body.u(x)))
+    assert longer.top(longer.u(np.array([-0.53])))[0] == pytest.approx(body.tops[0])  # carried on
+    # without fixed knots the whole roof line stretches with the end (the cabin's rear
+    # wall moves 2 cm: the fit used that to align a knot with it, and pulled a seen
+    # pickup's tailgate 8 cm out)
+    stretched = replace(body, x_r=body.x_r - 0.05)
+    assert np.abs(stretched.top(stretched.u(x)) - body.top(body.u(x))).max() > 0.01
+
+
+@pytest.mark.parametrize("seed", [1, 5])
+def test_the_roof_line_follows_a_vans_steep_front_where_seen(seed):
+    # a van seen from in front: bonnet, windscreen and roof drop 0.45 H within 12 % of
+    # the length; smoothing the roof line as strongly as a saloon's (weight 0.05) left it
+    # 16–18 cm off the seen bonnet (now 7–9 cm at worst)
+    from zvec_core.complete._prior import symmetry_plane
+    from zvec_core.normalize import normalize
+    from zvec_core.synth import make_partial_vehicle
+
+    pv = make_partial_vehicle(seed, body_type="van", view="front", points=8000)
+    canonical, t = normalize(pv.points)
+    truth = t.forward(pv.surface)
+    body, _ = fit_body(canonical, symmetry_plane(canonical)[0], True,
+                       ground=float(t.forward(pv.center[None])[0, 1]))
+    errors = []
+    for x in np.linspace(canonical[:, 0].min() + 0.01, canonical[:, 0].max() - 0.01, 40):
+        here, seen = np.abs(truth[:, 0] - x) < 0.01, np.abs(canonical[:, 0] - x) < 0.01
+        top = truth[here, 1].max()
+        if seen.sum() > 20 and canonical[seen, 1].max() > top - 0.01:  # the top seen here
+            errors.append(abs(body.top(body.u(x)) - top) * t.scale)
+    assert len(errors) >= 4 and max(errors) < 0.12 and np.mean(errors) < 0.04  # metres
 
 
 @pytest.mark.parametrize("shape", ["plane", "line", "blob"])

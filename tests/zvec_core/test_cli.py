@@ -203,3 +203,6 @@ def test_complete_and_robustness_commands(tmp_path, capsys):
     res = json.loads(stdout)
     assert set(res) == {"0.5", "0.25", "0.1", "0.05", "0.01"}
     assert all(v["vs_raw_full"] >= 0 for v in res.values())
+    # the floor given in world coordinates, as for zvec complete
+    code, stdout, _ = run_main(["robustness", str(src), "--ground", "100", "--json"], capsys)
+    assert code == 0 and set(json.loads(stdout)) == set(res)

@@ -41,6 +41,10 @@ HEIGHT_PER_WIDTH = 0.86  # height / width (0.8 sedan … 0.97 van)
 LENGTH_PER_WIDTH = 2.55  # length / width of a typical car (2.4 hatchback … 2.85 pickup)
 END_ZONE = 0.7  # |2u − 1| beyond which the ends taper and the underside rises
 SECTION_OFFSETS = (-0.02, 0.0, 0.02)  # neighbouring sections a distance looks into (Δx)
+# weight of the roof line's first differences (× √points): 0.05 flattened a van's steep
+# front (windscreen and bonnet 16–18 cm off where seen); at 0.02 the garage vehicles'
+# generated points lie within 5 cm of the truth 0.83 → 0.86 (full scans), KL at 1 % 2.11 → 1.90
+ROOF_SMOOTHING = 0.02
 
 
 @dataclass(frozen=True)
@@ -59,6 +63,9 @@ class Body:
     tops: tuple  # roof line at K knots (y)
     wheel_x: tuple = ()  # wheel centres along x (rear, front)
     caps: tuple = (True, True)  # sample the (rear, front) end cap: False where never seen
+    # x of the first and last roof-line knot; () puts them at the ends. Fixed, the knots
+    # stay where their heights were measured when the fit moves an end.
+    knots_x: tuple = ()
 
     # --- profiles ---------------------------------------------------------------
     @property
@@ -80,6 +87,9 @@ class Body:
         return np.clip((np.abs(2 * u - 1) - END_ZONE) / (1 - END_ZONE), 0.0, 1.0)
 
     def top(self, u):
+        if self.knots_x:
+            k0, k1 = self.knots_x
+            u = np.clip((self.x_r + u * self.length - k0) / (k1 - k0), 0.0, 1.0)
         return _interp_knots(u, self.tops)
 
     def bottom(self, u):
@@ -414,7 +424,7 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     tops = np.where(prior_mask, prior_tops, tops)
     body = Body(x_r=x_r, x_f=x_f, z0=z0, ground=ground, half=half, taper=0.1,
                 clearance=0.12 * height, rise=0.08 * height, exponent=5.0, tumblehome=0.15,
-                belt=0.6, tops=tuple(tops))
+                belt=0.6, tops=tuple(tops), knots_x=(x_r, x_f))
 
     free_r, free_f = seen[-1] or extra <= 0, seen[1] or extra <= 0
     v0 = _pack(body)
@@ -445,7 +455,7 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
         rows_a.append(r)
         rows_c.append(target)
 
-    s = 0.05 * sqrt_n
+    s = ROOF_SMOOTHING * sqrt_n
     for j in range(n_knots - 1):  # first-difference smoothing of the roof line
         prior([n_g + j, n_g + j + 1], [-s, s], 0.0)
     w = (0.5 if symmetric else 0.3) * sqrt_n * f_scale / max(prior_half, 1e-6)
@@ -572,11 +582,21 @@ def _far_end_prior(tops: np.ndarray, central: np.ndarray, measured: np.ndarray, 
 
 
 def _wheel_positions(points: np.ndarray, body: Body) -> tuple:
-    """Wheel centres along x: near the prior wheelbase, where the low points are."""
+    """Wheel centres along x, near the prior wheelbase: the centre (at one radius above
+    the ground) of the circle that the low points' tread arc follows best (robust: each
+    point counts its distance from the circle up to 0.2 r). Seen from one end, only the
+    near half of a tyre shows; the median x of its points, used before, lay about half a
+    radius off (aisle views of the completion benchmark: 14.5 → 1.3 cm mean error)."""
     r = body.wheel_radius
     low = points[points[:, 1] < body.ground + 0.6 * r]
     out = []
     for x in (body.x_r + body.length * (1 - WHEELBASE) / 2, body.x_f - body.length * (1 - WHEELBASE) / 2):
-        near = low[np.abs(low[:, 0] - x) < 1.2 * r, 0]
-        out.append(float(np.median(near)) if len(near) >= 20 and np.ptp(near) > r else x)
+        near = low[np.abs(low[:, 0] - x) < 1.2 * r]
+        if len(near) < 20 or np.ptp(near[:, 0]) < 0.4 * r:  # no arc to go by
+            out.append(x)
+            continue
+        grid = x + np.linspace(-1.2 * r, 1.2 * r, 97)
+        d = np.hypot(near[None, :, 0] - grid[:, None], near[None, :, 1] - (body.ground + r))
+        cost = np.minimum(np.abs(d - r), 0.2 * r).sum(axis=1)
+        out.append(float(grid[int(np.argmin(cost))]))
     return tuple(out)
