@@ -153,13 +153,18 @@ def test_far_end_prior_gives_a_hidden_front_a_bonnet():
 def test_far_end_prior_lowers_the_end_behind_a_short_cabin():
     ground, height = 0.0, 1.0
     u = np.linspace(0, 1, K)
-    # seen from the −x end: a bonnet (low), a windscreen, and a roof over 15 % of the length
-    tops = np.interp(u, [0, 0.18, 0.3, 0.45, 1], [0.62, 0.62, 1.0, 1.0, 1.0])
+    # seen from the −x end: a bonnet (low), a windscreen, a roof over 15 % of the length
+    # and the start of its drop (a rear window) at 0.5
+    tops = np.interp(u, [0, 0.18, 0.3, 0.45, 0.52, 1], [0.62, 0.62, 1.0, 1.0, 0.75, 0.75])
     central = u <= 0.45
-    prior, mask = _far_end_prior(tops, central, central.copy(), ground, height, {-1: True, 1: False})
+    measured = u <= 0.52
+    prior, mask = _far_end_prior(tops, central, measured, ground, height, {-1: True, 1: False})
     assert mask[u > 0.45].all() and not mask[u <= 0.45].any()
     assert np.allclose(prior[u > 0.6], 0.63)  # a deck: boot, bed or bonnet
     assert np.all(np.diff(prior[u > 0.4]) <= 1e-12)  # dropping from the roof, not rising
+    # the view stops on the roof (a van seen from in front): no drop seen, no deck
+    _, mask = _far_end_prior(tops, central, central.copy(), ground, height, {-1: True, 1: False})
+    assert not mask.any()
     # a long roof seen (an estate, SUV or van) carries on
     long_roof = np.interp(u, [0, 0.18, 0.3, 0.75, 1], [0.62, 0.62, 1.0, 1.0, 1.0])
     central = u <= 0.75

@@ -534,8 +534,10 @@ def _far_end_prior(tops: np.ndarray, central: np.ndarray, measured: np.ndarray, 
       hatchback), the hidden end is a front: a bonnet at 0.62 of the height over the last
       18 % of the length and a windscreen rising over the next 14 % (typical proportions
       of cars: bonnet 0.55–0.66 of the height over 16–22 % of the length).
-    * When the seen end is low and the roof's top (≥ 0.9 of the height) was measured
-      over less than 35 % of the length, the cabin is short — a saloon's or a pickup's (roof
+    * When the seen end is low, the roof's top (≥ 0.9 of the height) was measured over
+      less than 35 % of the length and the roof was seen to drop (a knot measured past it,
+      towards the hidden end, below 0.8 of the height; a van seen from in front shows
+      only the start of its roof), the cabin is short — a saloon's or a pickup's (roof
       about 0.25–0.3 of the length; hatchbacks, SUVs and vans 0.4–0.75): past the roof's
       end the line drops over 12 % of the length to a deck at 0.63 of the height and stays
       there, whichever the hidden end is — a boot (≈ 0.7), a pickup's bed (0.56 in our
@@ -567,7 +569,7 @@ def _far_end_prior(tops: np.ndarray, central: np.ndarray, measured: np.ndarray, 
             bonnet = ground + 0.62 * height
             shape = np.where(dist < 0.18, bonnet,
                              np.where(dist < 0.32, bonnet + (roof - bonnet) * (dist - 0.18) / 0.14, roof))
-        elif short_cabin:
+        elif short_cabin and _drop_seen(tops, measured, top_knots, hidden, ground + 0.8 * height):
             end = u[top_knots[-1]] if hidden > 0 else u[top_knots[0]]
             beyond = (u - end) * hidden  # from the roof's end towards the hidden end
             deck = ground + 0.63 * height
@@ -579,6 +581,16 @@ def _far_end_prior(tops: np.ndarray, central: np.ndarray, measured: np.ndarray, 
         prior[run] = shape[run]
         mask[run] = True
     return prior, mask
+
+
+def _drop_seen(tops, measured, top_knots, hidden: int, below: float) -> bool:
+    """Whether a knot measured past the roof's top, towards the hidden end, lies lower than
+    ``below``: the roof was seen to end (rear window, tailgate of a cabin). A view that stops
+    on the roof (a van seen from in front) says nothing of the cabin's length."""
+    edge = top_knots[-1] if hidden > 0 else top_knots[0]
+    k = np.arange(len(tops))
+    past = measured & ((k > edge) if hidden > 0 else (k < edge))
+    return bool(np.any(tops[past] < below))
 
 
 def _wheel_positions(points: np.ndarray, body: Body) -> tuple:
