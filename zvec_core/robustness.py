@@ -29,6 +29,8 @@ def robustness(completer: Completer, inputs: list[np.ndarray], *, ratios=RATIOS,
 
     ``floors``: per input, the floor plane ``(normal, d)`` (``normal · p = d``, the input's
     frame) or None; None for all: the completer estimates it."""
+    if floors is not None and len(floors) != len(inputs):
+        raise ValueError(f"{len(floors)} floors for {len(inputs)} inputs")
     rng = np.random.default_rng(seed)
     acc = {r: {"vs_raw_down": [], "vs_raw_full": [], "vs_completed_full": []} for r in ratios}
     for i, pts in enumerate(inputs):

@@ -52,3 +52,5 @@ def test_the_floor_given_reaches_every_completion(vehicle):
     again = robustness(Recording(get_completer()), [pts], ratios=(0.25, 0.01), floors=[floor])
     assert again == given  # seeded: the same downsampling, the same completions
     assert all(np.isfinite(v["vs_completed_full"]) for v in (*given.values(), *estimated.values()))
+    with pytest.raises(ValueError, match="2 floors for 1 inputs"):
+        robustness(rec, [pts], ratios=(0.5,), floors=[floor, floor])

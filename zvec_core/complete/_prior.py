@@ -51,6 +51,8 @@ from ._body import fit_body, thin
 
 # outer surface of a unit-length car in the canonical frame (sides, roof/hood, ends), ≈
 _SURFACE_AREA = 1.6
+# half a typical width per length (European cars 1.7–2.0 m wide at 3.8–5.4 m long)
+_HALF_WIDTH_PER_LENGTH = 0.205
 
 
 def observed_spacing(points: np.ndarray, k: int = 8, tree: cKDTree | None = None) -> float:
@@ -102,10 +104,10 @@ def symmetry_plane(points: np.ndarray, *, quantile: float = 50.0, margin: float 
 
 def _width_prior_plane(points: np.ndarray) -> float:
     """Symmetry plane for a vehicle seen from one side: half a typical width (0.41 ×
-    length; European cars 1.7–2.0 m wide at 3.8–5.4 m long) inward from the denser side."""
+    length) inward from the denser side."""
     z = points[:, 2]
     lo, hi = z.min(), z.max()
-    half = 0.205 * np.ptp(points[:, 0])
+    half = _HALF_WIDTH_PER_LENGTH * np.ptp(points[:, 0])
     near_lo = np.mean(z < lo + 0.1 * (hi - lo + 1e-9))
     near_hi = np.mean(z > hi - 0.1 * (hi - lo + 1e-9))
     return float(lo + half) if near_lo >= near_hi else float(hi - half)
@@ -126,7 +128,7 @@ def end_face_plane(points: np.ndarray, *, depth: float = 0.004, min_points: int 
     side views the midpoint lies 0.5 % ± 0.3 % of the width towards the seen side.)
     """
     x = points[:, 0]
-    need = 0.7 * 2 * 0.205 * np.ptp(x)
+    need = 0.7 * 2 * _HALF_WIDTH_PER_LENGTH * np.ptp(x)
     found = []
     for sel in (x < x.min() + depth, x > x.max() - depth):
         z = points[sel, 2]
