@@ -283,6 +283,21 @@ def test_the_roof_line_follows_a_vans_steep_front_where_seen(seed):
     assert len(errors) >= 4 and max(errors) < 0.12 and np.mean(errors) < 0.04  # metres
 
 
+@pytest.mark.parametrize("seed", [0, 4])
+def test_the_ground_not_given_is_where_the_tyres_touch(seed):
+    # seen from the aisle, a handful of points show the tyres' contact; the 0.5th
+    # percentile of the heights lay 0.07–0.1 of the height above the floor
+    from zvec_core.complete._prior import symmetry_plane
+    from zvec_core.normalize import normalize
+    from zvec_core.synth import make_partial_vehicle
+
+    pv = make_partial_vehicle(seed, view="aisle", points=20000)
+    canonical, t = normalize(pv.points)
+    body, _ = fit_body(canonical, symmetry_plane(canonical)[0], True)
+    floor = float(t.forward(pv.center[None])[0, 1])
+    assert abs(body.ground - floor) < 0.03 * pv.height / t.scale
+
+
 @pytest.mark.parametrize("shape", ["plane", "line", "blob"])
 def test_degenerate_inputs_complete_without_error(rng, shape):
     n = 500
