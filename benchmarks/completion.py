@@ -20,6 +20,8 @@
    For the garage vehicles also: the 1 % row with the floor given (as the pipeline
    completes), and the true surface against completed(full) (what an exactly right
    completion of the 1 % input would read).
+5. The garage vehicles against their true surfaces (CD-L1, F@5 cm), as scanned and as
+   completed with the floor known (as in the pipeline).
 """
 
 from __future__ import annotations
@@ -158,6 +160,20 @@ def truth_floor(clouds, truths) -> float:
     return float(np.mean(kls))
 
 
+def garage_scores(clouds, truths, floor) -> str:
+    """The garage vehicles (the product's case: one end seen from the aisle, the floor
+    known) against their true surfaces, as scanned and completed."""
+    prior, rows = get_completer(), []
+    for pts, truth in zip(clouds, truths):
+        can, t = normalize(pts)
+        done = t.inverse(prior.complete(can, ground=t.ground_height(pts, *floor)).points)
+        rows.append([_scores(pts, truth), _scores(done, truth)])
+    r = np.asarray(rows).mean(axis=0)
+    return markdown_table(["input", "CD-L1 m", "F@5cm", "precision", "recall"],
+                          [[name, *(round(float(v), 4 if i == 0 else 3) for i, v in enumerate(r[j]))]
+                           for j, name in enumerate(("scan", "full prior, floor given"))])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=60)
@@ -181,6 +197,8 @@ def main() -> None:
           f"completed (full) KL {given['vs_completed_full']:.3f} (mean)")
     print(f"\nthe true surface against completed(full), resampled alike: KL {truth_floor(cars, truths):.3f} "
           f"(mean; what a completion of the 1 % input that were exactly right would read)")
+    print(f"\n### The same {len(cars)} garage vehicles against their true surfaces (mean)\n")
+    print(garage_scores(cars, truths, floor))
 
 
 if __name__ == "__main__":
