@@ -368,9 +368,9 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     rng = np.random.default_rng(seed)
     p = points if len(points) <= max_points else points[rng.choice(len(points), max_points, replace=False)]
     roof = float(np.percentile(points[:, 1], 99.5))
-    # the lowest points but the few lowest (noise): tyres touch the ground, and a view
-    # that reaches down shows a handful of points of their contact; the 0.5th percentile
-    # used before lay 0.08 of the height up in the aisle views, 0.13 in the front views
+    # the lowest point bar a few (noise): tyres touch the ground, and a view that reaches
+    # down shows a handful of points of their contact; the 0.5th percentile used before
+    # lay 0.08 of the height up in the aisle views, 0.13 in the front views
     k = min(max(3, len(points) // 20000), len(points) - 1)
     lowest = float(np.partition(points[:, 1], k)[k])
     x_lo, x_hi = float(points[:, 0].min()), float(points[:, 0].max())
