@@ -183,7 +183,7 @@ def test_far_wheel_gives_the_length_of_a_vehicle_seen_from_one_end(rng):
     seen = np.r_[front, pts[tyre]]
     assert end_seen(seen, ground, height, 1) and not end_seen(seen, ground, height, -1)
     est = far_wheel_length(seen, ground, height, seen[:, 0].max(), -1)
-    assert est == pytest.approx(body.length, rel=0.01)
+    assert est == pytest.approx(body.length, rel=0.003)  # the axle on the tread arc
     fitted, info = fit_body(seen, 0.0, True, ground=ground)
     assert fitted.length == pytest.approx(body.length, rel=0.02)
     assert info["length_from"] == "far wheel" and fitted.caps == (True, True)  # placed: closed
