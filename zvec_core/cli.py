@@ -493,16 +493,14 @@ def complete(
     from .recompose import generated_attributes
 
     format_of(out)
-    if up not in ("z", "y"):
-        raise ConfigError(f"--up must be z or y, got {up!r}")
+    _check_up(up)
     impl = get_completer(load_config(CompleteConfig, {"backend": completer}))
     cloud = read_cloud(partial)
     t0 = time.perf_counter()
     canon, t = normalize(cloud.xyz, NormalizeConfig(input_frame=f"{up}_up"))
     ground_y = None
-    if ground is not None:  # a level floor at that height, in the file's local coordinates
-        axis = 2 if up == "z" else 1
-        ground_y = t.ground_height(cloud.xyz, np.eye(3)[axis], ground - cloud.origin[axis])
+    if ground is not None:
+        ground_y = t.ground_height(cloud.xyz, *_floor_plane(cloud, up, ground))
     done = impl.complete(canon, ground=ground_y)
     gen = t.inverse(done.points[done.generated])
     rows = np.arange(len(cloud))
@@ -546,13 +544,11 @@ def robustness_cmd(
     from .io import read_cloud
     from .robustness import robustness
 
-    if up not in ("z", "y"):
-        raise ConfigError(f"--up must be z or y, got {up!r}")
+    _check_up(up)
     impl = get_completer(load_config(CompleteConfig, {"backend": completer}))
     read = [read_cloud(p) for p in inputs]
     clouds = [c.xyz for c in read]
-    axis = 2 if up == "z" else 1
-    floors = None if ground is None else [(np.eye(3)[axis], ground - c.origin[axis]) for c in read]
+    floors = None if ground is None else [_floor_plane(c, up, ground) for c in read]
     with console.status(f"[bold]completing {len(clouds)} inputs at 5 sparsity levels…", spinner="dots"):
         res = robustness(impl, clouds, seed=seed, normalize_config=NormalizeConfig(input_frame=f"{up}_up"),
                          floors=floors)
@@ -566,6 +562,18 @@ def robustness_cmd(
         t.add_row(f"{100 * r:g} %", f"{row['vs_raw_down']:.4f}", f"{row['vs_raw_full']:.4f}",
                   f"{row['vs_completed_full']:.4f}")
     console.print(t)
+
+
+def _check_up(up: str) -> None:
+    if up not in ("z", "y"):
+        raise ConfigError(f"--up must be z or y, got {up!r}")
+
+
+def _floor_plane(cloud, up: str, ground: float) -> tuple:
+    """(normal, d) of a level floor at world height ``ground`` on the ``up`` axis, in the
+    cloud's local coordinates (those of ``cloud.xyz``)."""
+    axis = 2 if up == "z" else 1
+    return np.eye(3)[axis], ground - cloud.origin[axis]
 
 
 def _first_error(exc: Exception) -> str:

@@ -334,21 +334,17 @@ def far_wheel_length(points: np.ndarray, ground: float, height: float, x_seen: f
     low = points[points[:, 1] < ground + 0.4 * r]
     t = direction * (low[:, 0] - x_seen)  # distance from the seen end
     span = float(np.ptp(points[:, 0]))
-    beyond = t > 0.5 * span
-    far = t[beyond]
+    keep = t > 0.5 * span  # beyond mid-length
     if z0 is not None and half is not None:
-        middle = np.abs(low[beyond, 2] - z0) < 0.5 * half
-        if middle.sum() >= max(min_points, 0.5 * (~middle).sum()):
+        middle = keep & (np.abs(low[:, 2] - z0) < 0.5 * half)
+        if middle.sum() >= max(min_points, 0.5 * (keep & ~middle).sum()):
             return None
-        far = far[~middle]
-    if len(far) < min_points:
+        keep &= ~middle
+    if keep.sum() < min_points:
         return None
-    keep = beyond.copy()
-    if z0 is not None and half is not None:
-        keep[beyond] = ~middle
     # the tyre's near edge (the 5th percentile: a few strays nearer do not count); the
     # axle lies at most 0.8 r beyond it, on the circle the tread arc follows
-    edge = float(np.percentile(far, 5))
+    edge = float(np.percentile(t[keep], 5))
     axle = _arc_centre(t[keep], low[keep, 1], edge, edge + 1.6 * r, r, ground)
     length = axle / ((1 + WHEELBASE) / 2)
     return length if span <= length <= 1.4 * span else None
