@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import zvec_core  # noqa: F401  (first: its BLAS thread setting must precede numpy and scipy)
 
-import os
+import contextlib
 from pathlib import Path
 
 from prefect import flow, get_run_logger, task
@@ -38,8 +38,11 @@ from tasks.stages import (
     stage_key,
 )
 from zvec_core.config import RunConfig, worker_threads
+from zvec_core.errors import StageError, ZvecError
 from zvec_core.io import file_sha256, format_of
-from zvec_core.store import ArtifactStore
+from zvec_core.preflight import preflight
+from zvec_core.runlock import run_lock
+from zvec_core.store import ArtifactStore, default_store
 
 
 class VehiclesFailed(RuntimeError):
@@ -51,10 +54,22 @@ class VehiclesFailed(RuntimeError):
                          "; ".join(f"{k}: {v}" for k, v in sorted(failed.items())))
 
 
-def default_store() -> str:
-    """ZVEC_STORE, else the per-user cache folder."""
-    return os.environ.get("ZVEC_STORE") or str(
-        Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "zvec" / "store")
+
+
+@contextlib.contextmanager
+def stage(name: str, scan: str | None = None):
+    """Name the stage that is running (the CLI's progress line reads the log message) and
+    turn an unexpected exception in it into :class:`StageError` naming it; bad input
+    (:class:`ZvecError`) passes through, with the scan's path when it names no file."""
+    get_run_logger().info("stage %s", name)
+    try:
+        yield
+    except ZvecError as exc:
+        if exc.path is None and scan is not None:
+            raise type(exc)(exc.problem, scan) from None
+        raise
+    except Exception as exc:
+        raise StageError(name, exc) from exc
 
 
 def _run(task_fn, store: ArtifactStore, key: str, *args):
@@ -92,63 +107,78 @@ WORKERS = worker_threads()
 
 @flow(name="scan", log_prints=True, task_runner=ThreadPoolTaskRunner(max_workers=WORKERS))
 def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None = None) -> dict:
-    """Complete every parked vehicle of one scan; writes the run directory ``out``."""
-    logger = get_run_logger()
-    cfg = RunConfig.model_validate(config or {})
-    conf = cfg.model_dump()
-    st = ArtifactStore(store or default_store())
-    input_doc = {"path": str(scan), "sha256": file_sha256(scan), "format": format_of(scan)}
-    scan_key, _ = _run(load_scan, st, input_doc["sha256"], str(scan))
-    input_doc["points"] = st.meta(scan_key)["points"]
-    pre_key, _ = _run(preprocess_scan, st, stage_key("preprocess", conf["preprocess"], scan_key),
-                      scan_key, conf["preprocess"])
-    seg_cfg = {"segment": conf["segment"], "filter": conf["filter"]}
-    seg_key, _ = _run(segment_scan, st, stage_key("segment", seg_cfg, pre_key), pre_key,
-                      conf["segment"], conf["filter"])
-    accepted = [i["id"] for i in st.get_json(seg_key, "instances.json")["instances"]
-                if i["status"] == "accepted"]
-    logger.info("%d vehicles to complete", len(accepted))
-    canon = {iid: stage_key("normalize", conf["normalize"], scan_key, seg_key, str(iid))
-             for iid in accepted}
-    batch = stage_key("normalize", conf["normalize"], *canon.values())
-    state = normalize_instances.with_options(
-        refresh_cache=not (st.verify(batch) and all(st.verify(k) for k in canon.values()))
-    )(st.url, batch, scan_key, seg_key, canon, conf["normalize"], pre_key, return_state=True)
-    canon = {int(k): v for k, v in state.result().items()}
+    """Complete every parked vehicle of one scan; writes the run directory ``out``.
 
-    progress = create_progress_artifact(0.0, description="vehicles completed")
-    vehicles, failed = {}, {}
-    futures = {}
-    for iid, ck in canon.items():
-        meta = st.meta(ck)  # the ground under the vehicle is an input of its completion
-        key = stage_key("complete", conf["complete"], meta["points_sha256"], repr(meta.get("ground_y")))
-        vehicles[iid] = {"id": iid, "canon_key": ck, "done_key": None, "cache": "miss"}
-        if cfg.fanout == "gpu-pool":
-            hit = st.verify(key)
-            fut = complete_via_deployment.submit(cfg.deployment, st.url, key, ck, conf["complete"])
-        else:
-            hit = None
-            fut = fresh(complete_instance, st, key).submit(st.url, key, ck, conf["complete"])
-        futures[fut] = (iid, key, hit)
-    for n, fut in enumerate(as_completed(list(futures)), start=1):
-        iid, key, hit = futures[fut]
-        fut.wait()
-        state = fut.state
-        if state.is_completed():
-            vehicles[iid]["done_key"] = key
-            cached = state.name == "Cached" if hit is None else hit
-            vehicles[iid]["cache"] = "hit" if cached else "miss"
-            vehicles[iid]["seconds"] = st.meta(key).get("seconds")
-        else:
-            try:
-                fut.result()
-                err = state.message or state.name
-            except Exception as exc:  # the vehicle's own error, for the manifest
-                err = f"{type(exc).__name__}: {exc}"
-            vehicles[iid]["error"] = err
-            failed[iid] = err
-            logger.error("vehicle %d failed: %s", iid, err)
-        update_progress_artifact(progress, 100.0 * n / max(len(futures), 1))
+    First the preflight check (a deployment run on a worker fails here in seconds, with the
+    problem in one line: a missing file, an unwritable OUT, a store or weights that are not
+    there), then the run, holding OUT's lock so that two runs never write one folder."""
+    store = store or default_store()
+    with stage("preflight", scan):
+        cfg, _ = preflight(scan, out, config or {}, store)
+    with run_lock(out):
+        return _scan(scan, out, cfg, store)
+
+
+def _scan(scan: str, out: str, cfg: RunConfig, store: str) -> dict:
+    logger = get_run_logger()
+    conf = cfg.model_dump()
+    st = ArtifactStore(store)
+    with stage("load"):
+        input_doc = {"path": str(scan), "sha256": file_sha256(scan), "format": format_of(scan)}
+        scan_key, _ = _run(load_scan, st, input_doc["sha256"], str(scan))
+        input_doc["points"] = st.meta(scan_key)["points"]
+    with stage("preprocess", scan):
+        pre_key, _ = _run(preprocess_scan, st, stage_key("preprocess", conf["preprocess"], scan_key),
+                          scan_key, conf["preprocess"])
+    with stage("segment", scan):
+        seg_cfg = {"segment": conf["segment"], "filter": conf["filter"]}
+        seg_key, _ = _run(segment_scan, st, stage_key("segment", seg_cfg, pre_key), pre_key,
+                          conf["segment"], conf["filter"])
+        accepted = [i["id"] for i in st.get_json(seg_key, "instances.json")["instances"]
+                    if i["status"] == "accepted"]
+    logger.info("%d vehicles to complete", len(accepted))
+    with stage("normalize"):
+        canon = {iid: stage_key("normalize", conf["normalize"], scan_key, seg_key, str(iid))
+                 for iid in accepted}
+        batch = stage_key("normalize", conf["normalize"], *canon.values())
+        state = normalize_instances.with_options(
+            refresh_cache=not (st.verify(batch) and all(st.verify(k) for k in canon.values()))
+        )(st.url, batch, scan_key, seg_key, canon, conf["normalize"], pre_key, return_state=True)
+        canon = {int(k): v for k, v in state.result().items()}
+    with stage("complete"):
+        progress = create_progress_artifact(0.0, description="vehicles completed")
+        vehicles, failed = {}, {}
+        futures = {}
+        for iid, ck in canon.items():
+            meta = st.meta(ck)  # the ground under the vehicle is an input of its completion
+            key = stage_key("complete", conf["complete"], meta["points_sha256"], repr(meta.get("ground_y")))
+            vehicles[iid] = {"id": iid, "canon_key": ck, "done_key": None, "cache": "miss"}
+            if cfg.fanout == "gpu-pool":
+                hit = st.verify(key)
+                fut = complete_via_deployment.submit(cfg.deployment, st.url, key, ck, conf["complete"])
+            else:
+                hit = None
+                fut = fresh(complete_instance, st, key).submit(st.url, key, ck, conf["complete"])
+            futures[fut] = (iid, key, hit)
+        for n, fut in enumerate(as_completed(list(futures)), start=1):
+            iid, key, hit = futures[fut]
+            fut.wait()
+            state = fut.state
+            if state.is_completed():
+                vehicles[iid]["done_key"] = key
+                cached = state.name == "Cached" if hit is None else hit
+                vehicles[iid]["cache"] = "hit" if cached else "miss"
+                vehicles[iid]["seconds"] = st.meta(key).get("seconds")
+            else:
+                try:
+                    fut.result()
+                    err = state.message or state.name
+                except Exception as exc:  # the vehicle's own error, for the manifest
+                    err = f"{type(exc).__name__}: {exc}"
+                vehicles[iid]["error"] = err
+                failed[iid] = err
+                logger.error("vehicle %d failed: %s", iid, err)
+            update_progress_artifact(progress, 100.0 * n / max(len(futures), 1))
 
     stage_seconds = {
         "load": {"seconds": st.meta(scan_key).get("seconds")},
@@ -157,8 +187,10 @@ def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None
         "complete": {"seconds": sum(v.get("seconds") or 0 for v in vehicles.values()),
                      "vehicles": len(vehicles), "failed": len(failed), "fanout": cfg.fanout},
     }
-    manifest = write_outputs(st.url, str(out), scan_key, pre_key, seg_key,
-                             [vehicles[i] for i in sorted(vehicles)], conf, input_doc, stage_seconds)
+    with stage("write"):
+        manifest = write_outputs(st.url, str(out), scan_key, pre_key, seg_key,
+                                 [vehicles[i] for i in sorted(vehicles)], conf, input_doc,
+                                 stage_seconds)
     create_table_artifact(
         key="zvec-vehicles",
         table=[{"id": d["id"], "status": d["status"], "points": d["n_points"],

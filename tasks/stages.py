@@ -66,12 +66,28 @@ def _key(context, parameters):
     return parameters["key"]
 
 
+def retry_unless_bad_input(task, task_run, state) -> bool:
+    """Prefect ``retry_condition_fn``: retry failures from outside (I/O, memory, a model
+    load), never a :class:`~zvec_core.errors.ZvecError` — bad input fails the same way
+    every time, and retrying it only repeats its error (and its log) on the terminal."""
+    from zvec_core.errors import ZvecError
+
+    try:
+        state.result()
+    except ZvecError:
+        return False
+    except Exception:
+        return True
+    return True
+
+
 def fresh(task_fn, store: ArtifactStore, key: str):
     """``task_fn`` with its Prefect cache refreshed unless the store holds a valid artifact."""
     return task_fn.with_options(refresh_cache=not store.verify(key))
 
 
-@task(name="load-scan", cache_key_fn=_key, retries=2, retry_delay_seconds=2)
+@task(name="load-scan", cache_key_fn=_key, retries=2, retry_delay_seconds=2,
+      retry_condition_fn=retry_unless_bad_input)
 def load_scan(store_url: str, key: str, path: str) -> str:
     """The scan as Parquet in the store (key = hash of the file's bytes)."""
     from zvec_core.io import format_of, read_cloud
@@ -99,7 +115,7 @@ def preprocess_scan(store_url: str, key: str, scan_key: str, config: dict) -> st
     return key
 
 
-@task(name="segment", cache_key_fn=_key, retries=1)
+@task(name="segment", cache_key_fn=_key, retries=1, retry_condition_fn=retry_unless_bad_input)
 def segment_scan(store_url: str, key: str, pre_key: str, config: dict, filter_config: dict) -> str:
     """BEV + segmenter + Eq. 2 filter; instances with their scan rows, pictures."""
     import io
@@ -172,7 +188,8 @@ def normalize_instances(store_url: str, key: str, scan_key: str, seg_key: str,
     return instance_keys
 
 
-@task(name="complete", cache_key_fn=_key, retries=2, retry_delay_seconds=5)
+@task(name="complete", cache_key_fn=_key, retries=2, retry_delay_seconds=5,
+      retry_condition_fn=retry_unless_bad_input)
 def complete_instance(store_url: str, key: str, canon_key: str, config: dict) -> str:
     """Complete one canonical vehicle (retried: model loads and GPU memory can fail)."""
     from zvec_core.cloud import PointCloud

@@ -1,12 +1,15 @@
 """The ``zvec`` command line (typer + rich).
 
-Exit codes: 0 success; 2 bad input or usage — one line on stderr naming the file and the
-problem, no traceback.
+Exit codes: 0 success; 1 some vehicles failed, or an internal error (one line naming the
+stage and the log file with the full trace); 2 bad input or usage — one line on stderr
+naming the file and the problem. No traceback ever reaches the terminal.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
 import sys
 import time
@@ -18,15 +21,16 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .errors import ConfigError, ZvecError
+from .errors import ConfigError, StageError, ZvecError
 
 app = typer.Typer(
     name="zvec",
     help=(
         "ZVeC: find every parked vehicle in a LiDAR scan of a parking garage, complete its "
         "missing geometry, and put it back into the scene.\n\n"
-        "Point clouds: LAS/LAZ 1.2–1.4, PLY (ascii/binary), PCD, Parquet. "
-        "Exit codes: 0 ok, 2 bad input or usage."
+        "Point clouds: LAS/LAZ 1.1–1.4, PLY (ascii/binary), PCD, Parquet. "
+        "Exit codes: 0 ok, 1 vehicles failed or an internal error (the log file is named), "
+        "2 bad input or usage."
     ),
     no_args_is_help=True,
     add_completion=False,
@@ -62,13 +66,16 @@ def info(
     lo, hi = world.min(axis=0), world.max(axis=0)
     attrs = {
         name: {
-            "dtype": str(values.dtype),
+            "dtype": str(values.dtype) + (f"×{values.shape[1]}" if values.ndim == 2 else ""),
             "min": _num(np.min(values)),
             "max": _num(np.max(values)),
         }
         for name, values in cloud.attributes.items()
     }
     las = cloud.meta.get("las")
+    from .io import crs_label
+
+    crs = crs_label(cloud.meta)
     summary = {
         "file": str(file),
         "format": cloud.meta.get("format"),
@@ -77,10 +84,13 @@ def info(
         "extent": (hi - lo).tolist(),
         "origin": cloud.origin.tolist(),
         "attributes": attrs,
+        "crs": cloud.meta.get("crs"),
         "read_seconds": round(seconds, 3),
     }
     if las:
-        summary["las"] = las
+        summary["las"] = {k: v for k, v in las.items() if k not in ("vlrs", "evlrs")}
+        summary["las"]["vlrs"] = [_record_doc(r) for r in las.get("vlrs", ())]
+        summary["las"]["evlrs"] = [_record_doc(r) for r in las.get("evlrs", ())]
     if as_json:
         typer.echo(json.dumps(summary, indent=1))
         return
@@ -90,12 +100,18 @@ def info(
     for axis, a, b in zip("xyz", lo, hi):
         head.add_row(f"{axis} range", f"{a:.3f} … {b:.3f}  ({b - a:.3f} m)")
     head.add_row("local origin", ", ".join(f"{v:.3f}" for v in cloud.origin))
+    head.add_row("CRS", crs or "none recorded")
     if las:
         head.add_row("LAS version / point format", f"{las['version']} / {las['point_format']}")
         head.add_row("scale", ", ".join(f"{v:g}" for v in las["scales"]))
         head.add_row("offset", ", ".join(f"{v:.3f}" for v in las["offsets"]))
         if las.get("extra_dims"):
-            head.add_row("extra dimensions", ", ".join(las["extra_dims"]))
+            head.add_row("extra dimensions", ", ".join(f"{n} ({t})" for n, t in las["extra_dims"].items()))
+        for key, label in (("vlrs", "VLRs"), ("evlrs", "EVLRs")):
+            if las.get(key):
+                head.add_row(label, ", ".join(
+                    f"{r['user_id']}/{r['record_id']}" + (f" {r['description']!r}" if r["description"] else "")
+                    for r in las[key]))
     head.add_row("read in", f"{seconds:.2f} s")
     console.print(head)
     if attrs:
@@ -105,6 +121,14 @@ def info(
         for name, a in attrs.items():
             table.add_row(name, a["dtype"], _fmt(a["min"]), _fmt(a["max"]))
         console.print(table)
+
+
+def _record_doc(rec: dict) -> dict:
+    """A VLR as ``zvec info --json`` shows it: ids, description and size, not the bytes."""
+    import base64
+
+    return {"user_id": rec["user_id"], "record_id": rec["record_id"],
+            "description": rec["description"], "bytes": len(base64.b64decode(rec["data"]))}
 
 
 def _num(v):
@@ -398,49 +422,200 @@ def ablation(
     console.print(t)
 
 
-def _run_config(config: Optional[Path], segmenter: Optional[str], completer: Optional[str]) -> dict:
-    from .config import RunConfig, load_config, read_config_file
-
-    data = read_config_file(config) if config else {}
+def _overrides(segmenter: Optional[str], completer: Optional[str]) -> dict:
+    out = {}
     if segmenter:
-        data.setdefault("segment", {})["backend"] = segmenter
+        out["segment"] = {"backend": segmenter}
     if completer:
-        data.setdefault("complete", {})["backend"] = completer
-    return load_config(RunConfig, data).model_dump()
+        out["complete"] = {"backend": completer}
+    return out
+
+
+def _default_store() -> str:
+    from .store import default_store
+
+    return default_store()
+
+
+@app.command()
+def check(
+    scan: Path = typer.Argument(..., help="Scan a run would read (.las .laz .ply .pcd .parquet)."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run directory a run would write."),
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML/JSON/YAML run settings."),
+    segmenter: Optional[str] = typer.Option(None, help="classical (default) or sam3."),
+    completer: Optional[str] = typer.Option(None, help="prior (default) or none."),
+    store: Optional[str] = typer.Option(None, help="Artifact store: folder or fsspec URL (default $ZVEC_STORE or ~/.cache/zvec/store)."),
+) -> None:
+    """Preflight only: check in seconds what a run would need, and write nothing.
+
+    The settings (unknown keys and wrong types named), the scan's header (format, points),
+    memory, the output folder (writable, not a file, not in use), the store (driver,
+    reachable, writable), the model weights on this machine and the device. Exit 0 when a
+    run would start; otherwise exit 2 with one line saying what to do.
+    """
+    from .preflight import preflight
+
+    t0 = time.perf_counter()
+    _, rows = preflight(scan, out, config, store or _default_store(),
+                        overrides=_overrides(segmenter, completer))
+    table = Table(title=f"zvec check {scan}", title_justify="left")
+    for col in ("check", "verified", "s"):
+        table.add_column(col, justify="right" if col == "s" else "left")
+    for r in rows:
+        table.add_row(r.name, r.detail, f"{r.seconds:.2f}")
+    console.print(table)
+    console.print(f"[green]ready[/]: a run would start ({time.perf_counter() - t0:.1f} s)")
+
+
+config_app = typer.Typer(help="The run settings: every key with its default, unit and meaning.",
+                         no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+
+@config_app.command("show")
+def config_show(
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML/JSON/YAML settings to apply over the defaults."),
+    as_json: bool = typer.Option(False, "--json", help="Print the effective settings as JSON."),
+) -> None:
+    """The effective settings (defaults, or a file over them), key by key with units."""
+    from .preflight import check_config
+
+    cfg, where = check_config(config)
+    if as_json:
+        typer.echo(cfg.model_dump_json(indent=1))
+        return
+    table = Table(title=f"settings: {where}", title_justify="left")
+    for col in ("key", "value", "meaning"):
+        table.add_column(col)
+    for key, value, text in _settings_rows(cfg):
+        table.add_row(key, json.dumps(value), text)
+    console.print(table)
+
+
+def _settings_rows(model, prefix: str = ""):
+    from pydantic import BaseModel
+
+    for name, field in type(model).model_fields.items():
+        value = getattr(model, name)
+        key = f"{prefix}{name}"
+        if isinstance(value, BaseModel):
+            yield from _settings_rows(value, key + ".")
+        else:
+            yield key, value, field.description or ""
+
+
+models_app = typer.Typer(help="Model weights on this machine: where they are, and fetching them "
+                         "(the only command that downloads; runs never do).", no_args_is_help=True)
+app.add_typer(models_app, name="models")
+
+_MODELS = {"sam3": ("facebook/sam3", ("config.json", "processor_config.json"))}
+
+
+@models_app.command("status")
+def models_status() -> None:
+    """Which model weights are on this machine (looked up offline)."""
+    from .preflight import hf_cache_dir, local_weights
+
+    table = Table(title=f"models (Hugging Face cache: {hf_cache_dir()})", title_justify="left")
+    for col in ("name", "model id", "on this machine"):
+        table.add_column(col)
+    for name, (model_id, configs) in _MODELS.items():
+        table.add_row(name, model_id, local_weights(model_id, configs) or "no")
+    console.print(table)
+
+
+@models_app.command("fetch")
+def models_fetch(
+    name: str = typer.Argument(..., help="sam3"),
+    model: Optional[str] = typer.Option(None, help="Model id or URL-less name to fetch instead of the default."),
+) -> None:
+    """Download a backend's weights into the Hugging Face cache (needs internet; SAM 3 is
+    gated: accept its licence on huggingface.co and `hf auth login` first)."""
+    if name not in _MODELS:
+        raise ConfigError(f"unknown model {name!r}; known: {', '.join(_MODELS)}")
+    model_id = model or _MODELS[name][0]
+    try:
+        from huggingface_hub import snapshot_download
+    except ImportError:
+        raise ConfigError(f"fetching {name} needs huggingface_hub: pip install 'zvec[{name}]'") from None
+    with console.status(f"[bold]downloading {model_id}…", spinner="dots"):
+        try:
+            path = snapshot_download(model_id)
+        except Exception as exc:  # network, gating, a wrong id: one line
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ConfigError(f"cannot fetch {model_id}: {type(exc).__name__}: {first[:200]}") from None
+    console.print(f"[green]fetched[/] {model_id} → {path}")
 
 
 @app.command()
 def run(
     scan: Path = typer.Argument(..., help="Scan to process (.las .laz .ply .pcd .parquet)."),
     out: Path = typer.Option(..., "--out", "-o", help="Run directory to write (manifest.json, scene_completed.*, instances/, report.html)."),
-    config: Optional[Path] = typer.Option(None, "--config", help="TOML/JSON run settings ([preprocess], [segment], [filter], [normalize], [complete], fanout)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML/JSON/YAML run settings ([preprocess], [segment], [filter], [normalize], [complete], fanout)."),
     segmenter: Optional[str] = typer.Option(None, help="classical (default) or sam3."),
     completer: Optional[str] = typer.Option(None, help="prior (default) or none."),
     store: Optional[str] = typer.Option(None, help="Artifact store: folder or fsspec URL (default $ZVEC_STORE or ~/.cache/zvec/store)."),
 ) -> None:
     """Run the whole pipeline on one scan as the Prefect 'scan' flow.
 
-    Uses the Prefect server in PREFECT_API_URL if set, else a temporary local one. Every
+    First the preflight of `zvec check` (seconds; a problem is one line, exit 2, nothing
+    written). Uses the Prefect server in PREFECT_API_URL if set, else a temporary local one. Every
     stage is cached by content hash in the store: a rerun skips what is done, and after a
     failure redoes only the failed vehicles. Exit code 1 if some vehicles failed (listed).
     """
-    from .io import format_of, read_cloud
+    from .preflight import preflight
 
-    format_of(scan)
-    conf = _run_config(config, segmenter, completer)
-    read_cloud(scan)  # bad input fails here with one line, before any server starts
+    # everything that can be known before the first stage, in seconds, before any server
+    cfg, _ = preflight(scan, out, config, store or _default_store(),
+                       overrides=_overrides(segmenter, completer))
+    conf = cfg.model_dump()
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     from flows.scan import VehiclesFailed, scan_flow
 
+    from .logfile import quiet_console
+
+    quiet_console()  # Prefect's console logging → the log file; progress on the status line
     t0 = time.perf_counter()
     try:
-        with console.status(f"[bold]running the scan flow on {scan}…", spinner="dots"):
-            manifest = scan_flow(str(scan), str(out), conf, store)
+        with console.status(f"[bold]running the scan flow on {scan}…", spinner="dots") as status, \
+                _stage_progress(status, scan):
+            manifest = scan_flow(str(scan), str(out), conf, store or _default_store())
     except VehiclesFailed as exc:
         _print_run(exc.manifest, out, time.perf_counter() - t0)
         err_console.print(f"zvec: {exc}", markup=False)
         raise typer.Exit(1)
     _print_run(manifest, out, time.perf_counter() - t0)
+
+
+_STAGE_WORDS = {"load": "reading the scan", "preprocess": "preprocessing", "segment": "segmenting",
+                "normalize": "normalising the vehicles", "complete": "completing the vehicles",
+                "write": "writing the run directory"}
+
+
+class _StatusHandler(logging.Handler):
+    """Shows the scan flow's "stage NAME" log records on the terminal's status line."""
+
+    def __init__(self, status, scan: Path):
+        super().__init__(logging.INFO)
+        self.status, self.scan, self.t0 = status, scan, time.perf_counter()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        msg = record.getMessage()
+        if msg.startswith("stage "):
+            name = msg[6:].strip()
+            self.status.update(f"[bold]{self.scan.name}: {_STAGE_WORDS.get(name, name)}…[/] "
+                               f"({time.perf_counter() - self.t0:.0f} s)")
+
+
+@contextlib.contextmanager
+def _stage_progress(status, scan: Path):
+    handler = _StatusHandler(status, scan)
+    flow_logger = logging.getLogger("prefect.flow_runs")
+    flow_logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        flow_logger.removeHandler(handler)
 
 
 def _print_run(manifest: dict, out: Path, seconds: float) -> None:
@@ -586,15 +761,31 @@ def _first_error(exc: Exception) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point: ZVeC errors become one line on stderr and exit code 2."""
+    """Console entry point: ZVeC errors become one line on stderr and exit code 2; an
+    unexpected error one line naming the stage (or command) and the log file that holds
+    its traceback, exit code 1."""
+    from .logfile import log_exception
+
+    args = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in args if not a.startswith("-")), "zvec")
     try:
-        app(args=argv, prog_name="zvec")
+        app(args=args, prog_name="zvec", standalone_mode=True)
     except ZvecError as exc:
         err_console.print(f"zvec: error: {exc}", markup=False)
+        sys.exit(exc.exit_code)
+    except StageError as exc:
+        log = log_exception(exc.stage, exc.cause)
+        err_console.print(f"zvec: internal error in stage {exc.stage}: {exc} (full trace in {log})",
+                          markup=False)
         sys.exit(exc.exit_code)
     except KeyboardInterrupt:
         err_console.print("zvec: interrupted", markup=False)
         sys.exit(130)
+    except Exception as exc:  # a bug: one line here, the trace in the log file
+        log = log_exception(command, exc)
+        err_console.print(f"zvec: internal error in {command}: {StageError(command, exc)} "
+                          f"(full trace in {log})", markup=False)
+        sys.exit(1)
 
 
 if __name__ == "__main__":

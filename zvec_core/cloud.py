@@ -30,8 +30,8 @@ class PointCloud:
         World position of the local frame's origin.
     index : (N,) ndarray of int64, optional
         Original point index; ``arange(N)`` when omitted.
-    attributes : dict of str to (N,) ndarray, optional
-        Per-point attributes, any numeric dtype.
+    attributes : dict of str to (N,) or (N, k) ndarray, optional
+        Per-point attributes, any numeric dtype; (N, k) for array dimensions.
     meta : dict, optional
         JSON-serialisable format details for faithful write-back.
     """
@@ -56,9 +56,9 @@ class PointCloud:
                 raise ValueError(f"index must have shape ({n},), got {self.index.shape}")
         for name, values in self.attributes.items():
             values = np.asarray(values)
-            if values.shape != (n,):
+            if values.ndim not in (1, 2) or values.shape[0] != n:
                 raise ValueError(
-                    f"attribute {name!r} must have shape ({n},), got {values.shape}"
+                    f"attribute {name!r} must have shape ({n},) or ({n}, k), got {values.shape}"
                 )
             self.attributes[name] = values
 

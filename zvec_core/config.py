@@ -48,6 +48,13 @@ class PlaneConfig(_Stage):
     min_ceiling_coverage: float = Field(
         0.3, ge=0, le=1, description="share of floor tiles a ceiling must cover to count"
     )
+    min_points: int = Field(100, ge=3, description="fewer points than this: no floor can be fitted")
+    min_floor_points: int = Field(
+        20, ge=3, description="points a height slice needs to count as dense (sparse scans)")
+    min_floor_coverage: float = Field(
+        0.25, ge=0, le=1,
+        description="share of the scan's xy tiles the floor's inliers must cover; less is no floor "
+        "(a single object, a facade, rolling terrain)")
     max_ceiling_angle_deg: float = Field(5.0, gt=0, le=45, description="°; ceiling ∥ ground check")
     min_ceiling_height: float = Field(2.1, gt=0, description="m above ground; lower slices are not a ceiling")
     seed: int = Field(0, description="RANSAC random seed (results are deterministic)")
@@ -126,6 +133,9 @@ class Sam3SegmenterConfig(_Stage):
     """SAM 3 through Hugging Face transformers (text prompt; GPU workers)."""
 
     model: str = Field("facebook/sam3", description="model id or local path (gated weights)")
+    download: bool = Field(
+        False, description="fetch the weights from the Hugging Face Hub when they are not on this "
+        "machine (off: a run never downloads; `zvec models fetch sam3` does)")
     prompt: str = Field("car", description="text prompt (paper: 'car')")
     device: str = Field("auto", description="'auto' (cuda if available), 'cuda', 'cpu', …")
     dtype: Literal["auto", "float32", "float16", "bfloat16"] = Field(
@@ -230,28 +240,51 @@ class PreprocessConfig(_Stage):
 
 def load_config(model: type[BaseModel], data: dict | None = None, **overrides) -> BaseModel:
     """Build ``model`` from a dict, raising :class:`ConfigError` with a readable message."""
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(f"settings must be a table of keys, got {type(data).__name__}")
     try:
         return model.model_validate({**(data or {}), **overrides})
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first.get("loc", ())) or model.__name__
+        if first.get("type") == "extra_forbidden":
+            raise ConfigError(f"unknown setting {where} (see `zvec config show` for the "
+                              "settings there are)") from None
         raise ConfigError(f"bad setting {where}: {first.get('msg')}") from None
 
 
+CONFIG_SUFFIXES = (".toml", ".json", ".yaml", ".yml")
+
+
 def read_config_file(path: str | os.PathLike) -> dict:
-    """Settings from a ``.toml`` or ``.json`` file, as a dict (errors name the file)."""
+    """Settings from a ``.toml``, ``.json`` or ``.yaml``/``.yml`` file, as a dict (errors
+    name the file)."""
     path = Path(path)
     if not path.is_file():
         raise FileAccessError("no such config file", path)
-    text = path.read_text()
+    suffix = path.suffix.lower()
+    if suffix not in CONFIG_SUFFIXES:
+        raise ConfigError(f"{path}: config files are .toml, .json or .yaml")
     try:
-        if path.suffix.lower() == ".toml":
-            return tomllib.loads(text)
-        if path.suffix.lower() == ".json":
-            return json.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot parse ({exc})") from None
-    raise ConfigError(f"{path}: config files are .toml or .json")
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FileAccessError(f"cannot read the config file ({exc})", path) from None
+    try:
+        if suffix == ".toml":
+            data = tomllib.loads(text)
+        elif suffix == ".json":
+            data = json.loads(text)
+        else:
+            import yaml  # PyYAML, a dependency of Prefect
+
+            data = yaml.safe_load(text)
+            data = {} if data is None else data
+    except Exception as exc:  # tomllib, json and yaml each raise their own parse errors
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(f"{path}: cannot parse ({first[:200]})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: settings must be a table of keys, got {type(data).__name__}")
+    return data
 
 
 def stage_config(model: type[BaseModel], path: str | os.PathLike | None, section: str) -> BaseModel:

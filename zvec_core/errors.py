@@ -52,3 +52,18 @@ class ConfigError(ZvecError):
 
 class ModelUnavailableError(ZvecError):
     """A model backend cannot run: its extra is not installed or its weights are absent."""
+
+
+class StageError(Exception):
+    """An unexpected failure inside one stage of a run: a bug or the environment (memory,
+    disk, a library), not the input. The CLI prints one line naming the stage and the log
+    file that holds the full trace, and exits with code 1.
+    """
+
+    exit_code = 1
+
+    def __init__(self, stage: str, cause: BaseException):
+        self.stage = stage
+        self.cause = cause
+        text = str(cause).strip().splitlines()
+        super().__init__(f"{type(cause).__name__}: {text[0][:300] if text else ''}".rstrip(": "))

@@ -29,11 +29,13 @@ def save_bev(path: str | os.PathLike, bev: BEVImage) -> None:
 
 
 def _palette(k: int) -> np.ndarray:
+    if k == 0:  # a scan with no candidate at all: nothing to colour (cv2 refuses empty input)
+        return np.zeros((0, 3), np.uint8)
     rng = np.random.default_rng(12345)
     hues = (np.arange(k) * 0.61803398875 % 1.0 * 179).astype(np.uint8)
     hsv = np.stack([hues, np.full(k, 200, np.uint8), np.full(k, 255, np.uint8)], 1)
     rgb = cv2.cvtColor(hsv[None], cv2.COLOR_HSV2RGB)[0]
-    return rgb[rng.permutation(k)] if k else rgb
+    return rgb[rng.permutation(k)]
 
 
 def instances_picture(bev: BEVImage, instances) -> np.ndarray:

@@ -205,8 +205,8 @@ def fit_boundary_planes(xyz: np.ndarray, config: PlaneConfig | None = None,
     cfg = config or PlaneConfig()
     rng = np.random.default_rng(cfg.seed)
     n = len(xyz)
-    if n < 100:
-        raise InputError(f"too few points ({n}) to find the ground plane")
+    if n < cfg.min_points:
+        raise InputError(f"too few points to fit a floor: {n:,} (at least {cfg.min_points} needed)")
     sub = xyz if n <= 1_000_000 else xyz[rng.choice(n, 1_000_000, replace=False)]
 
     # 1. up axis from per-tile low points
@@ -218,19 +218,34 @@ def fit_boundary_planes(xyz: np.ndarray, config: PlaneConfig | None = None,
     else:
         up = np.array([0.0, 0.0, 1.0])
 
-    # 2. height histogram along up: lowest dense slice → ground
+    # 2. height histogram along up: lowest dense slice → ground. A slice needs a share of
+    # the fullest bin and, in sparse scans, an absolute count (else a stray low point wins).
     h0 = sub @ up
     counts, edges = _histogram(h0, cfg.histogram_bin)
-    dense = np.flatnonzero(counts >= cfg.dense_fraction * counts.max())
+    need = max(cfg.dense_fraction * counts.max(), min(cfg.min_floor_points, counts.max()))
+    dense = np.flatnonzero(counts >= need)
     lo_bin = dense[0]
     slab = (xyz @ up >= edges[lo_bin] - cfg.slab) & (xyz @ up <= edges[lo_bin + 1] + cfg.slab)
-    g_n, g_d, g_in = ransac_plane(xyz[slab], threshold=cfg.ransac_threshold,
-                                  iterations=cfg.ransac_iterations, sample=cfg.ransac_sample,
-                                  rng=rng, hint=up, max_angle_deg=10.0)
+    try:
+        g_n, g_d, g_in = ransac_plane(xyz[slab], threshold=cfg.ransac_threshold,
+                                      iterations=cfg.ransac_iterations, sample=cfg.ransac_sample,
+                                      rng=rng, hint=up, max_angle_deg=10.0)
+    except ValueError:  # too few or degenerate points in the lowest slice
+        raise InputError(
+            f"no floor found: the lowest dense slice holds {int(slab.sum())} points that fit no "
+            "level plane") from None
     g_pts = xyz[slab][g_in]
+    # tiles no larger than a twentieth of the scan's extent, so that the outline of a single
+    # object (a car's lower edges) does not pass for a floor in a small scan
+    extent = float(np.max(np.ptp(sub[:, :2], axis=0)))
+    floor_cover = _coverage(g_pts, sub, min(cfg.tile_size, max(extent / 20, 0.05)))
+    if floor_cover < cfg.min_floor_coverage or len(g_pts) < cfg.min_floor_points:
+        raise InputError(
+            f"no floor found: the lowest dense slice covers {floor_cover:.0%} of the footprint "
+            f"(at least {cfg.min_floor_coverage:.0%} needed; is this a garage scan?)")
     ground = Plane(normal=tuple(g_n), d=g_d, inliers=int(g_in.sum()),
                    rmse=float(np.sqrt(np.mean((g_pts @ g_n - g_d) ** 2))))
-    info = {"tilt_deg": math.degrees(math.acos(np.clip(g_n[2], -1, 1)))}
+    info = {"tilt_deg": math.degrees(math.acos(np.clip(g_n[2], -1, 1))), "floor_coverage": floor_cover}
 
     # 3. highest dense slice above min_ceiling_height → ceiling, if it is one
     h = sub @ g_n - g_d

@@ -39,11 +39,11 @@ def generated_attributes(scan: PointCloud, measured: np.ndarray, n: int) -> dict
     out = {}
     for name, values in scan.attributes.items():
         mine = values[measured] if len(measured) else values[:0]
-        if name in _MEDIAN_ATTRS and len(mine):
+        if name in _MEDIAN_ATTRS and len(mine) and values.ndim == 1:
             fill = np.median(mine.astype(np.float64))
             if not np.isfinite(fill):
                 fill = 0.0
-        elif name in _MODE_ATTRS and len(mine):
+        elif name in _MODE_ATTRS and len(mine) and values.ndim == 1:
             vals, counts = np.unique(mine, return_counts=True)
             fill = vals[np.argmax(counts)]
         else:
@@ -51,7 +51,7 @@ def generated_attributes(scan: PointCloud, measured: np.ndarray, n: int) -> dict
         if np.issubdtype(values.dtype, np.integer):
             info = np.iinfo(values.dtype)
             fill = int(np.clip(np.rint(fill), info.min, info.max))
-        out[name] = np.full(n, fill, dtype=values.dtype)
+        out[name] = np.full((n,) + values.shape[1:], fill, dtype=values.dtype)
     return out
 
 

@@ -28,6 +28,12 @@ from .cloud import PointCloud
 RECORD = "_artifact.json"
 
 
+def default_store() -> str:
+    """``$ZVEC_STORE``, else the per-user cache folder ``~/.cache/zvec/store``."""
+    return os.environ.get("ZVEC_STORE") or str(
+        Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "zvec" / "store")
+
+
 def artifact_key(stage: str, version: str, config: dict | None = None, *inputs: str) -> str:
     """SHA-256 of (stage, code version, canonical JSON of the config, input keys)."""
     doc = json.dumps({"stage": stage, "version": version, "config": config or {},

@@ -215,3 +215,19 @@ def test_stage_code_versions_cover_every_module_they_run():
         for info in pkgutil.iter_modules(package.__path__):
             path = Path(package.__path__[0], info.name + ".py").resolve()
             assert path in versioned, f"{stage} stage version misses {info.name}"
+
+
+def test_flow_preflight_refuses_before_any_stage(garage, tmp_path):
+    """On a worker the scan flow's first step is the preflight: an OUT that is a file fails
+    the run in seconds, before the scan is loaded into the store."""
+    from flows.scan import scan_flow
+    from zvec_core.errors import FileAccessError
+
+    _, scan = garage
+    (tmp_path / "taken").write_text("x")
+    store = tmp_path / "store"
+    with pytest.raises(FileAccessError, match="is a file, not a folder"):
+        scan_flow(str(scan), str(tmp_path / "taken"), None, str(store))
+    assert not store.exists() or not any(store.rglob("_artifact.json"))
+    with pytest.raises(Exception, match="unknown setting segment.colour"):
+        scan_flow(str(scan), str(tmp_path / "run"), {"segment": {"colour": "red"}}, str(store))

@@ -30,8 +30,8 @@ def test_help_lists_the_commands():
     assert result.exit_code == 0
     commands = set(typer.main.get_command(app).commands)
     # every command that exists works (tests below); later ones are added when they do
-    assert commands == {"ablation", "complete", "demo", "eval", "info", "preprocess", "robustness",
-                        "run", "segment", "synth", "synth-vehicle"}
+    assert commands == {"ablation", "check", "complete", "config", "demo", "eval", "info", "models",
+                        "preprocess", "robustness", "run", "segment", "synth", "synth-vehicle"}
     for command in commands:
         assert command in result.output
         sub = runner.invoke(app, [command, "--help"])
@@ -206,3 +206,51 @@ def test_complete_and_robustness_commands(tmp_path, capsys):
     # the floor given in world coordinates, as for zvec complete
     code, stdout, _ = run_main(["robustness", str(src), "--ground", "100", "--json"], capsys)
     assert code == 0 and set(json.loads(stdout)) == set(res)
+
+
+def test_info_shows_crs_records_and_array_dimensions(tmp_path, capsys):
+    from tests.las_corpus import make_corpus
+
+    files = dict((p.name, p) for p, _ in make_corpus(tmp_path))
+    code, stdout, _ = run_main(["info", str(files["array_extra.las"]), "--json"], capsys)
+    assert code in (0, None)
+    doc = json.loads(stdout)
+    assert doc["crs"]["epsg"] == 32633
+    assert doc["attributes"]["Colors"]["dtype"] == "uint8×3"
+    assert doc["las"]["extra_dims"]["Colors"] == "3u1"
+    code, stdout, _ = run_main(["info", str(files["crs_evlr.laz"])], capsys)
+    assert "EPSG:32633 (WGS 84 / UTM zone 33N)" in stdout
+    assert "ZVEC_TEST/1000" in stdout and "LASF_Projection/34735" in stdout
+
+
+def test_an_unexpected_error_is_one_line_naming_the_log(tmp_path, capsys, monkeypatch):
+    import zvec_core.io
+
+    def boom(path):
+        raise MemoryError("out of memory")
+
+    monkeypatch.setattr(zvec_core.io, "read_cloud", boom)
+    monkeypatch.setenv("ZVEC_LOG_DIR", str(tmp_path / "logs"))
+    code, stdout, stderr = run_main(["info", str(tmp_path / "x.las")], capsys)
+    assert code == 1
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in stdout + stderr
+    assert lines[0].startswith("zvec: internal error in info: MemoryError: out of memory (full trace in ")
+    log = lines[0].rsplit("full trace in ", 1)[1].rstrip(")")
+    assert "Traceback" in open(log).read()
+
+
+def test_config_show_and_models_status(capsys, tmp_path, monkeypatch):
+    from huggingface_hub import constants
+
+    code, stdout, _ = run_main(["config", "show", "--json"], capsys)
+    doc = json.loads(stdout)
+    assert doc["preprocess"]["planes"]["min_points"] == 100 and doc["segment"]["sam3"]["download"] is False
+    (tmp_path / "c.yaml").write_text("segment:\n  resolution: 0.1\n")
+    code, stdout, _ = run_main(["config", "show", "--config", str(tmp_path / "c.yaml")], capsys)
+    assert "segment.resolution" in stdout and "0.1" in stdout
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hf"))
+    code, stdout, _ = run_main(["models", "status"], capsys)
+    assert "facebook/sam3" in stdout
+    code, _, stderr = run_main(["models", "fetch", "gpt"], capsys)
+    assert code == 2 and "unknown model 'gpt'; known: sam3" in stderr

@@ -333,3 +333,142 @@ def test_missing_directory_and_unreadable(tmp_path, monkeypatch):
     monkeypatch.setattr(builtins, "open", deny)
     with pytest.raises(FileAccessError, match="permission denied"):
         read_cloud(locked)
+
+
+# ------------------------------------------------ records, CRS and array dimensions (issue 21)
+
+def _raw_records(path) -> tuple[list, list]:
+    """(VLRs, EVLRs) as (user_id, record_id, bytes), parsed by laspy independently of zvec."""
+    with laspy.open(path) as r:
+        header = r.header
+        evlrs = header.evlrs or []
+
+    def raw(v):
+        data = v.record_data if isinstance(v, laspy.VLR) else v.record_data_bytes()
+        return (v.user_id, v.record_id, bytes(data))
+
+    return [raw(v) for v in header.vlrs], [raw(v) for v in evlrs]
+
+
+def _crs_records(path) -> list:
+    vlrs, evlrs = _raw_records(path)
+    return [v for v in vlrs + evlrs if v[0] == "LASF_Projection"]
+
+
+@pytest.fixture(scope="module")
+def las_corpus(tmp_path_factory):
+    from tests.las_corpus import make_corpus
+
+    return dict((p.name, p) for p, _ in make_corpus(tmp_path_factory.mktemp("corpus")))
+
+
+@pytest.mark.parametrize("name", ["crs_evlr.laz", "v12_pf1.las", "v14_pf6.las", "array_extra.las"])
+def test_crs_records_byte_identical_through_las_and_parquet(tmp_path, las_corpus, name):
+    from tests.las_corpus import GEOASCII, GEODOUBLES, GEOKEYS, wkt
+
+    src = las_corpus[name]
+    original = _crs_records(src)
+    assert original  # every one of these carries CRS records
+    cloud = read_cloud(src)
+    assert cloud.meta["crs"]["epsg"] == 32633
+    raw = {(u, r): d for u, r, d in original}
+    if ("LASF_Projection", 34735) in raw:  # laspy reads back what the corpus wrote
+        assert raw[("LASF_Projection", 34735)] == GEOKEYS
+        assert raw[("LASF_Projection", 34736)] == GEODOUBLES
+        assert raw[("LASF_Projection", 34737)] == GEOASCII
+    if ("LASF_Projection", 2112) in raw:
+        assert raw[("LASF_Projection", 2112)] == wkt()
+    ext = src.suffix
+    direct = write_cloud(tmp_path / f"direct{ext}", cloud)
+    via = write_cloud(tmp_path / f"via{ext}", read_cloud(write_cloud(tmp_path / "c.parquet", cloud)))
+    for out in (direct, via):
+        assert _crs_records(out) == original
+        assert _raw_records(out)[1] == _raw_records(src)[1]  # EVLRs, every byte
+        with laspy.open(out) as r:
+            assert r.header.global_encoding.wkt == laspy.open(src).header.global_encoding.wkt
+            assert r.header.parse_crs().to_epsg() == 32633
+
+
+def test_every_vlr_and_evlr_kept_but_layout_records(tmp_path, las_corpus):
+    src = las_corpus["crs_evlr.laz"]
+    vlrs, evlrs = _raw_records(src)
+    assert vlrs[-1][:2] == ("laszip encoded", 22204)  # the writer makes its own
+    vlrs = vlrs[:-1]
+    assert ("ZVEC_TEST", 7, b"level 2, scanned 2026-12-01") in vlrs
+    assert [(u, r) for u, r, _ in evlrs] == [("ZVEC_TEST", 1000), ("LASF_Projection", 2112)]
+    cloud = read_cloud(src)
+    out = write_cloud(tmp_path / "o.laz", cloud.subset(np.arange(0, len(cloud), 2)))
+    got = _raw_records(out)
+    assert (got[0][:-1], got[1]) == (vlrs, evlrs) and got[0][-1][0] == "laszip encoded"
+    # as LAS (uncompressed) the LASzip VLR goes; nothing else does
+    out = write_cloud(tmp_path / "o.las", cloud)
+    assert _raw_records(out) == (vlrs, evlrs)
+    # the extra-bytes VLR is made anew from the dimensions, not copied
+    arr = read_cloud(las_corpus["array_extra.las"])
+    assert all(v["record_id"] != 4 for v in arr.meta["las"]["vlrs"])
+
+
+def test_copc_records_are_not_copied(tmp_path, rng):
+    path = tmp_path / "c.las"
+    header = laspy.LasHeader(version="1.4", point_format=6)
+    header.vlrs.append(laspy.VLR("copc", 1, "copc info", bytes(160)))
+    header.vlrs.append(laspy.VLR("LASF_Projection", 2112, "OGC WKT", b"GEOGCS[]\0"))
+    las = laspy.LasData(header)
+    las.x = las.y = las.z = rng.uniform(0, 10, 50)
+    las.write(str(path))
+    cloud = read_cloud(path)
+    assert [(v["user_id"], v["record_id"]) for v in cloud.meta["las"]["vlrs"]] == [("LASF_Projection", 2112)]
+    assert "crs" not in cloud.meta  # pyproj cannot read that WKT; the record is still kept
+    out = write_cloud(tmp_path / "o.las", cloud)
+    assert _raw_records(out)[0] == [("LASF_Projection", 2112, b"GEOGCS[]\0")]
+
+
+@pytest.mark.parametrize("ext", ["las", "laz", "parquet", "ply", "pcd"])
+def test_array_extra_dimensions_round_trip(tmp_path, las_corpus, ext):
+    src = las_corpus["array_extra.las"]
+    cloud = read_cloud(src)
+    with laspy.open(src) as r:
+        pts = r.read_points(r.header.point_count)
+        reference = {n: np.array(pts[n]) for n in ("Colors", "tilt", "range")}
+    assert cloud.attributes["Colors"].shape == (len(cloud), 3)
+    assert cloud.attributes["Colors"].dtype == np.uint8
+    back = read_cloud(write_cloud(tmp_path / f"o.{ext}", cloud))
+    for name, ref in reference.items():
+        if ext == "pcd":  # PCD fields of COUNT k come back as name_0 … name_{k-1}
+            got = (np.stack([back.attributes[f"{name}_{i}"] for i in range(ref.shape[1])], 1)
+                   if ref.ndim == 2 else back.attributes[name])
+        else:
+            got = back.attributes[name]
+        assert got.dtype == ref.dtype and np.array_equal(got, ref), name
+    if ext in ("las", "laz"):
+        with laspy.open(tmp_path / f"o.{ext}") as r:
+            dim = r.header.point_format.dimension_by_name("Colors")
+            assert (dim.num_elements, np.dtype(dim.dtype).base) == (3, np.uint8)
+
+
+def test_ply_and_parquet_carry_the_crs_as_wkt(tmp_path, las_corpus):
+    import pyproj
+
+    cloud = read_cloud(las_corpus["v14_pf6.las"])
+    ply = write_cloud(tmp_path / "o.ply", cloud)
+    header = ply.read_bytes().split(b"end_header")[0].decode()
+    line = next(l for l in header.splitlines() if l.startswith("comment crs_wkt "))
+    assert pyproj.CRS.from_wkt(line[len("comment crs_wkt "):]).to_epsg() == 32633
+    pq_path = write_cloud(tmp_path / "o.parquet", cloud)
+    meta = pq.read_schema(pq_path).metadata
+    assert pyproj.CRS.from_wkt(meta[b"crs_wkt"].decode()).to_epsg() == 32633
+    # a PLY read by zvec keeps the CRS, and a LAS written from it carries it again
+    las = write_cloud(tmp_path / "back.las", read_cloud(ply))
+    with laspy.open(las) as r:
+        assert r.header.parse_crs().to_epsg() == 32633
+
+
+def test_crs_added_to_las_from_a_cloud_that_only_knows_it(tmp_path, rng):
+    import pyproj
+
+    from zvec_core.io._las import crs_doc
+
+    cloud = PointCloud(rng.uniform(0, 10, (100, 3)), origin=[537000.0, 4813000.0, 0.0],
+                       meta={"crs": crs_doc(pyproj.CRS.from_epsg(32633))})
+    with laspy.open(write_cloud(tmp_path / "o.las", cloud)) as r:
+        assert r.header.parse_crs().to_epsg() == 32633

@@ -201,3 +201,41 @@ def test_config_defaults_are_documented():
         for name, field in model.model_fields.items():
             assert field.description, f"{model.__name__}.{name} lacks a description"
     assert BandConfig().max_height == 2.0  # the paper's vehicle height
+
+
+# -------------------------------------------- scans that are not garages (issue 21)
+
+def test_too_few_points_for_a_floor(rng):
+    from zvec_core.errors import InputError
+
+    with pytest.raises(InputError, match="too few points to fit a floor: 50 "):
+        fit_boundary_planes(rng.uniform(0, 10, (50, 3)))
+
+
+def test_a_single_object_has_no_floor():
+    from zvec_core.errors import InputError
+    from zvec_core.synth import make_partial_vehicle
+
+    car = make_partial_vehicle(2, view="orbit", points=3000).points
+    with pytest.raises(InputError, match=r"no floor found: the lowest dense slice covers \d+% of "
+                                         r"the footprint"):
+        fit_boundary_planes(car)
+
+
+def test_sparse_scan_floor_is_not_a_stray_low_point(rng):
+    """1 065 points, a few of them far below the floor (the case that once fitted a plane
+    to one point): the floor is still found, at its height."""
+    n = 1065
+    xyz = np.c_[rng.uniform(0, 20, n), rng.uniform(0, 20, n), rng.normal(0, 0.01, n)]
+    xyz[:400, 2] += rng.uniform(0.1, 2.5, 400)  # things standing on it
+    xyz[400:403, 2] = [-1.9, -1.2, -0.7]  # stray returns below
+    ground, _, info = fit_boundary_planes(xyz)
+    assert abs(ground.d) < 0.02 and ground.normal[2] > 0.999
+    assert info["floor_coverage"] > 0.5
+
+
+def test_a_single_plane_runs_to_an_empty_band(rng):
+    n = 4000
+    plane = PointCloud(np.c_[rng.uniform(0, 20, n), rng.uniform(0, 20, n), rng.normal(0, 0.01, n)])
+    cleaned, record = preprocess(plane)
+    assert len(cleaned) == 0 and record.counts["ground_and_below"] + record.counts["band"] == n

@@ -203,3 +203,17 @@ def test_partial_views_hide_what_they_should():
     roof = make_partial_vehicle(2, view="roof", points=5000)
     local_z = roof.points[:, 2] - roof.center[2]
     assert np.median(local_z) > 0.6 * roof.height  # roof-heavy
+
+
+def test_outdoor_tile_is_sloped_open_and_cluttered():
+    from zvec_core.synth._outdoor import make_outdoor
+
+    a, b = make_outdoor(3, size=40.0, density=10.0), make_outdoor(3, size=40.0, density=10.0)
+    assert np.array_equal(a.xyz, b.xyz)  # deterministic per seed
+    cls = a.attributes["classification"]
+    assert set(np.unique(cls)) == {2, 5, 6}  # ground, trees, buildings
+    ground = a.xyz[cls == 2]
+    slope = np.polyfit(ground[:, 0], ground[:, 2], 1)[0]
+    assert 0.02 < slope < 0.06  # the terrain rises along x
+    assert np.ptp(a.xyz[:, 2]) > 5  # buildings and trees stand well above it
+    assert a.origin[2] == 210.0 and len(a) > 10_000

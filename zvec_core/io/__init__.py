@@ -19,9 +19,10 @@ from pathlib import Path
 from ..cloud import PointCloud
 from ..errors import UnsupportedFormatError
 from ._common import atomic_write, check_readable, validate_cloud
-from ._las import read_las, write_las
+from ._las import crs_label, read_las, write_las
 from ._parquet import cloud_to_table, read_parquet, table_to_cloud, write_parquet
 from ._pcd import read_pcd, write_pcd
+from ._probe import Probe, probe
 from ._ply import read_ply, write_ply
 
 __all__ = [
@@ -29,7 +30,10 @@ __all__ = [
     "file_sha256",
     "atomic_write",
     "cloud_to_table",
+    "crs_label",
     "format_of",
+    "probe_file",
+    "Probe",
     "read_cloud",
     "table_to_cloud",
     "write_cloud",
@@ -84,6 +88,15 @@ def read_cloud(path: str | os.PathLike) -> PointCloud:
     check_readable(path)
     cloud = _READERS[fmt](path)
     return validate_cloud(cloud, path)
+
+
+def probe_file(path: str | os.PathLike) -> Probe:
+    """Format and point count of a point-cloud file from its header alone (no points read);
+    the same errors as :func:`read_cloud` for what a header can show."""
+    path = Path(path)
+    fmt = format_of(path)
+    check_readable(path)
+    return probe(path, fmt)
 
 
 def write_cloud(path: str | os.PathLike, cloud: PointCloud) -> Path:

@@ -1,8 +1,9 @@
 """Parquet (pyarrow): the internal format between stages.
 
 Columns ``x, y, z`` (local float64), ``index`` (int64) and one column per attribute with
-its dtype; the schema metadata key ``zvec`` holds ``{"origin": [...], "meta": {...}}`` so
-that the cloud comes back exactly, LAS scale/offset included.
+its dtype (an (N, k) attribute as a fixed-size list of k); the schema metadata key ``zvec``
+holds ``{"origin": [...], "meta": {...}}`` so that the cloud comes back exactly, LAS
+scale/offset and records included, and ``crs_wkt`` the CRS as WKT for other programs.
 """
 
 from __future__ import annotations
@@ -28,10 +29,24 @@ def cloud_to_table(cloud: PointCloud) -> pa.Table:
     for name, values in cloud.attributes.items():
         if name in _RESERVED:
             raise ValueError(f"attribute name {name!r} is reserved")
+        if values.ndim == 2:
+            values = pa.FixedSizeListArray.from_arrays(
+                pa.array(np.ascontiguousarray(values).reshape(-1)), values.shape[1])
         columns[name] = values
     table = pa.table(columns)
     extra = {"origin": cloud.origin.tolist(), "meta": cloud.meta}
-    return table.replace_schema_metadata({"zvec": json.dumps(extra)})
+    metadata = {"zvec": json.dumps(extra)}
+    if cloud.meta.get("crs"):
+        metadata["crs_wkt"] = cloud.meta["crs"]["wkt"]
+    return table.replace_schema_metadata(metadata)
+
+
+def _column(table: pa.Table, name: str) -> np.ndarray:
+    col = table.column(name)
+    if pa.types.is_fixed_size_list(col.type):
+        flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+        return flat.reshape(len(col), col.type.list_size)
+    return col.to_numpy(zero_copy_only=False)
 
 
 def table_to_cloud(table: pa.Table, path: Path | None = None) -> PointCloud:
@@ -46,11 +61,7 @@ def table_to_cloud(table: pa.Table, path: Path | None = None) -> PointCloud:
     if not raw:  # a foreign Parquet file: x/y/z are world coordinates
         xyz = xyz - origin
     index = table.column("index").to_numpy() if "index" in names else None
-    attributes = {
-        n: table.column(n).to_numpy(zero_copy_only=False)
-        for n in names
-        if n not in _RESERVED
-    }
+    attributes = {n: _column(table, n) for n in names if n not in _RESERVED}
     meta = extra.get("meta") or {"format": "parquet"}
     return PointCloud(xyz, origin=origin, index=index, attributes=attributes, meta=meta)
 

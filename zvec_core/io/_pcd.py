@@ -168,7 +168,7 @@ def write_pcd(path: Path, cloud: PointCloud) -> None:
     fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
     for name, values in cloud.attributes.items():
         dt = np.dtype(np.uint8) if values.dtype == np.bool_ else values.dtype
-        fields.append((name, "<" + dt.str[1:]))
+        fields.append((name, "<" + dt.str[1:], values.shape[1:]))
     data = np.empty(len(cloud), dtype=fields)
     world = cloud.world
     for i, c in enumerate("xyz"):
@@ -179,10 +179,10 @@ def write_pcd(path: Path, cloud: PointCloud) -> None:
     header = "\n".join([
         "# .PCD v0.7 - Point Cloud Data file format (written by zvec)",
         "VERSION 0.7",
-        "FIELDS " + " ".join(n for n, _ in fields),
-        "SIZE " + " ".join(str(np.dtype(t).itemsize) for _, t in fields),
-        "TYPE " + " ".join(kinds[np.dtype(t).kind] for _, t in fields),
-        "COUNT " + " ".join("1" for _ in fields),
+        "FIELDS " + " ".join(f[0] for f in fields),
+        "SIZE " + " ".join(str(np.dtype(f[1]).itemsize) for f in fields),
+        "TYPE " + " ".join(kinds[np.dtype(f[1]).kind] for f in fields),
+        "COUNT " + " ".join(str(f[2][0]) if len(f) > 2 and f[2] else "1" for f in fields),
         f"WIDTH {len(cloud)}",
         "HEIGHT 1",
         "VIEWPOINT 0 0 0 1 0 0 0",

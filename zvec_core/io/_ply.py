@@ -6,7 +6,10 @@ they come after the vertices; before the vertices only scalar-only elements can 
 skipped. Writing is binary little-endian with **double** x/y/z in world coordinates (the
 run-directory contract; CloudCompare and PDAL read it) and the attributes after them.
 ZVeC writes its LAS metadata into a ``comment zvec {...}`` header line so that a cloud that
-went LAS → PLY → LAS keeps its scale and offset; other programs ignore the comment.
+went LAS → PLY → LAS keeps its scale, offset, VLRs and CRS (EVLRs, which may be large, are
+left out), and the CRS as ``comment crs_wkt <WKT>`` for other programs. An (N, k) attribute
+is written as k properties ``name_0`` … ``name_{k-1}`` and read back as one when the zvec
+comment names it.
 """
 
 from __future__ import annotations
@@ -117,7 +120,14 @@ def read_ply(path: Path) -> PointCloud:
                 meta.update(json.loads(comment[5:]))
             except json.JSONDecodeError:
                 pass
+        elif comment.startswith("crs_wkt ") and "crs" not in meta:
+            meta["crs"] = {"wkt": comment[8:].strip(), "name": None, "epsg": None}
+    arrays = meta.pop("arrays", None) or {}
     attributes = {n: np.array(data[n]) for n in names if n not in ("x", "y", "z")}
+    for name, k in arrays.items():
+        parts = [f"{name}_{i}" for i in range(int(k))]
+        if all(p in attributes for p in parts):
+            attributes[name] = np.stack([attributes.pop(p) for p in parts], axis=1)
     return PointCloud.from_world(
         world, origin=default_origin(world[np.isfinite(world).all(axis=1)]),
         attributes=attributes, meta=meta,
@@ -180,24 +190,37 @@ def write_ply(path: Path, cloud: PointCloud, *, ascii: bool = False) -> None:
     """Binary little-endian PLY (or ascii) with double world x/y/z and all attributes."""
     fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
     columns = []
+    arrays = {}
     for name, values in cloud.attributes.items():
         code = _ply_code(values.dtype)
-        fields.append((name, "<" + code))
-        columns.append((name, values, code))
+        if values.ndim == 2:
+            arrays[name] = values.shape[1]
+            for i in range(values.shape[1]):
+                fields.append((f"{name}_{i}", "<" + code))
+                columns.append((f"{name}_{i}", values[:, i], code))
+        else:
+            fields.append((name, "<" + code))
+            columns.append((name, values, code))
     data = np.empty(len(cloud), dtype=fields)
     world = cloud.world
     data["x"], data["y"], data["z"] = world[:, 0], world[:, 1], world[:, 2]
     for name, values, code in columns:
         data[name] = values.astype(code)
     lines = ["ply", f"format {'ascii' if ascii else 'binary_little_endian'} 1.0"]
-    keep = {k: cloud.meta[k] for k in ("las",) if k in cloud.meta}
+    keep = {k: cloud.meta[k] for k in ("las", "crs") if k in cloud.meta}
+    if "las" in keep:
+        keep["las"] = {k: v for k, v in keep["las"].items() if k != "evlrs"}
+    if arrays:
+        keep["arrays"] = arrays
     if keep:
         lines.append("comment zvec " + json.dumps(keep, separators=(",", ":")))
+    if cloud.meta.get("crs"):
+        lines.append("comment crs_wkt " + " ".join(cloud.meta["crs"]["wkt"].split()))
     lines.append(f"element vertex {len(cloud)}")
     lines += [f"property {_NUMPY_TO_PLY[np.dtype(t).str[1:]]} {n}" for n, t in fields]
     lines.append("end_header")
     with atomic_write(path) as f:
-        f.write(("\n".join(lines) + "\n").encode("ascii"))
+        f.write(("\n".join(lines) + "\n").encode("utf-8"))
         if ascii:
             fmts = ["%.17g" if np.dtype(t).kind == "f" else "%d" for _, t in fields]
             np.savetxt(f, _as_rows(data), fmt=fmts)

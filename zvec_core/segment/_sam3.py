@@ -27,9 +27,9 @@ from . import InstanceMask
 
 _HOW_TO_GET = (
     "SAM 3 weights are gated: accept the licence at https://huggingface.co/facebook/sam3, "
-    "run `huggingface-cli login` and `huggingface-cli download facebook/sam3` on a machine "
-    "with internet (or copy the folder here), then set segment.sam3.model to that folder or "
-    "keep 'facebook/sam3' with the Hugging Face cache in place"
+    "log in (`hf auth login`) and run `zvec models fetch sam3` on a machine with internet "
+    "(or copy the folder here), then set segment.sam3.model to that folder or keep "
+    "'facebook/sam3' with the Hugging Face cache in place"
 )
 
 
@@ -143,8 +143,12 @@ class Sam3Segmenter:
         device, dtype = self.device_and_dtype()
         if self._model is None or self._processor is None:
             try:
-                self._processor = Sam3Processor.from_pretrained(self.config.model)
-                self._model = Sam3Model.from_pretrained(self.config.model, dtype=dtype)
+                # offline unless downloads are asked for: a run never hangs on Hub retries
+                offline = not self.config.download
+                self._processor = Sam3Processor.from_pretrained(self.config.model,
+                                                                local_files_only=offline)
+                self._model = Sam3Model.from_pretrained(self.config.model, dtype=dtype,
+                                                        local_files_only=offline)
             except (OSError, ValueError) as exc:
                 first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
                 raise ModelUnavailableError(
