@@ -41,4 +41,4 @@ deploy: setup
 	-$(BIN)/prefect work-pool create cpu --type process
 	-$(BIN)/prefect work-pool create gpu --type process
 	$(BIN)/prefect work-pool set-concurrency-limit gpu 1
-	$(BIN)/prefect deploy --all --prefect-file deployments/prefect.yaml
+	$(BIN)/prefect --no-prompt deploy --all --prefect-file deployments/prefect.yaml

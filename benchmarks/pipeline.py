@@ -4,9 +4,10 @@
 
 Each size runs in its own process (peak RSS per size): a garage at the default scan
 density (the level grows with the point count), then the ``scan`` flow twice against a
-fresh store — the second run, into the same run directory, is all cache hits. Prefect's temporary server start-up is
+fresh store — the second run, into the same run directory, is all cache hits, and a third
+into a new run directory (a nightly job) copies the run directory from the store. Prefect's temporary server start-up is
 timed separately (a trivial flow before the first run). Targets: 10 M points end to end
-≤ 90 s and ≤ 3 GB peak; rerun ≤ 10 % of the first run.
+≤ 90 s and ≤ 3 GB peak; rerun ≤ 10 % of the first run; rerun into a new OUT ≤ 15 %.
 """
 
 from __future__ import annotations
@@ -51,9 +52,12 @@ def _one(n: int, tmp: Path) -> dict:
     t0 = time.perf_counter()
     m2 = scan_flow(str(scan), str(tmp / "run1"), None, str(tmp / "store"))  # rerun in place
     second = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    scan_flow(str(scan), str(tmp / "run2"), None, str(tmp / "store"))  # rerun into a new OUT
+    third = time.perf_counter() - t0
     st = m1["stages"]
     return {"points": m1["input"]["points"], "vehicles": m1["summary"]["completed"],
-            "startup_s": startup, "first_s": first, "rerun_s": second,
+            "startup_s": startup, "first_s": first, "rerun_s": second, "rerun_new_s": third,
             "load_s": st["load"]["seconds"], "preprocess_s": st["preprocess"]["seconds"],
             "segment_s": st["segment"]["seconds"], "complete_cpu_s": st["complete"]["seconds"],
             "hits": m2["summary"]["cache_hits"], "peak_rss_gb": peak_rss_gb()}
@@ -80,11 +84,13 @@ def main() -> None:
                      round(r["first_s"], 1), round(r["load_s"], 2), round(r["preprocess_s"], 2),
                      round(r["segment_s"], 2), round(r["complete_cpu_s"], 1),
                      round(r["rerun_s"], 1), f"{100 * r['rerun_s'] / r['first_s']:.0f} %",
+                     round(r["rerun_new_s"], 1), f"{100 * r['rerun_new_s'] / r['first_s']:.0f} %",
                      r["hits"], round(r["peak_rss_gb"], 2)])
         print(f"done {n:g}", file=sys.stderr, flush=True)
     print(markdown_table(["points", "vehicles", "Prefect start s", "first run s", "load s",
                           "preprocess s", "segment s", "completion CPU s (sum)", "rerun s",
-                          "rerun / first", "cache hits", "peak RSS GB"], rows))
+                          "rerun / first", "rerun new OUT s", "new OUT / first", "cache hits",
+                          "peak RSS GB"], rows))
 
 
 if __name__ == "__main__":

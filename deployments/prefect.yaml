@@ -9,12 +9,16 @@
 #   prefect deployment run 'scan/zvec-scan' --param scan=/data/level2.laz --param out=/runs/level2
 # Artifacts must be readable by every worker: set ZVEC_STORE (and PREFECT_LOCAL_STORAGE_PATH
 # for Prefect's cache records) to a shared mount or an fsspec URL such as s3://bucket/zvec.
+# Code: a worker runs the flows of the zvec it has installed (the repository of an editable
+# install, or site-packages); set ZVEC_REPO on the worker to run another checkout.
 name: zvec
 prefect-version: 3.9.1
 
 pull:
-  - prefect.deployments.steps.set_working_directory:
-      directory: "{{ $ZVEC_REPO | default('/opt/zvec') }}"
+  # flows.steps.set_working_directory: $ZVEC_REPO if the worker sets it, else the folder of
+  # the installed flows package (prefect.yaml has no default() filter: see flows/steps.py)
+  - flows.steps.set_working_directory:
+      directory: "{{ $ZVEC_REPO }}"
 
 deployments:
   - name: zvec-scan
@@ -25,7 +29,7 @@ deployments:
       out: /runs/scan
       config:
         fanout: gpu-pool
-        deployment: complete-instance/zvec-complete-instance
+        deployment: complete-vehicles/zvec-complete-vehicles
       store: null
     work_pool:
       name: cpu
@@ -35,10 +39,10 @@ deployments:
         active: false
     tags: [zvec, scan]
 
-  - name: zvec-complete-instance
-    description: Complete one canonical vehicle (GPU worker).
-    entrypoint: flows/scan.py:complete_instance_flow
+  - name: zvec-complete-vehicles
+    description: Complete a batch of canonical vehicles in one process (GPU worker; the
+      model loads once per run, each vehicle is its own task and fails alone).
+    entrypoint: flows/scan.py:complete_vehicles_flow
     work_pool:
       name: gpu
-    concurrency_limit: 1
     tags: [zvec, gpu]

@@ -1,6 +1,11 @@
 # One box: Prefect server + CPU worker + GPU worker sharing the artifact store.
 #   docker compose -f docker/compose.yaml up -d
-#   (then, once: prefect deploy --all --prefect-file deployments/prefect.yaml against it)
+#   PREFECT_API_URL=http://localhost:4200/api make deploy     (pools, then prefect deploy --all)
+#   prefect deployment run 'scan/zvec-scan' --param scan=/data/level2.laz --param out=/runs/level2 --watch
+# Both images hold the code at /opt/zvec (ZVEC_REPO, where the deployments' pull step cds).
+# Across machines, replace the `store` volume by a bucket: ZVEC_STORE=s3://bucket/zvec and
+# PREFECT_LOCAL_STORAGE_PATH on a shared mount (or a Prefect result-storage block), plus the
+# AWS_* credentials (FSSPEC_S3_ENDPOINT_URL for MinIO and other S3-compatible stores).
 services:
   prefect-server:
     image: prefecthq/prefect:3.9.1-python3.11

@@ -1,9 +1,12 @@
-"""Prefect flows: ``scan`` (a whole scan, end to end) and ``complete-instance`` (one vehicle).
+"""Prefect flows: ``scan`` (a whole scan, end to end) and ``complete-vehicles`` (a batch of
+vehicles on a GPU worker).
 
-``scan``: load → preprocess → segment (+ filter) → normalise each vehicle → complete each
-vehicle → recompose + metrics + report into the run directory. Completion fans out
-in-process (thread pool, default) or as one ``complete-instance`` deployment run per
-vehicle on the GPU work pool (``fanout = "gpu-pool"``), awaited concurrently. A vehicle
+``scan``: preflight → load → preprocess → segment (+ filter) → normalise each vehicle →
+complete each vehicle → recompose + metrics + report into the run directory. Completion
+fans out in-process (thread pool, default) or as ``gpu_batches`` runs of the
+``complete-vehicles`` deployment on the GPU work pool (``fanout = "gpu-pool"``), each
+completing its share of the vehicles in one process (a process start and a model load per
+batch, not per vehicle), awaited concurrently. A vehicle
 whose completion fails fails alone: the scan still recomposes the others, records it as
 ``failed`` with the error, and then the flow run ends Failed (exit code 1 in the CLI). Every
 step is cached by its artifact key, so the next run — or ``prefect flow-run retry`` of the
@@ -78,25 +81,60 @@ def _run(task_fn, store: ArtifactStore, key: str, *args):
     return state.result(), ("hit" if state.name == "Cached" else "miss")
 
 
-@flow(name="complete-instance", log_prints=True)
-def complete_instance_flow(store: str, key: str, canon_key: str, config: dict) -> str:
-    """Complete one canonical vehicle (the GPU pool's deployment)."""
+@flow(name="complete-vehicles", log_prints=True,
+      task_runner=ThreadPoolTaskRunner(max_workers=worker_threads()))
+def complete_vehicles_flow(store: str, items: list[dict], config: dict):
+    """Complete a batch of canonical vehicles in one process (the GPU pool's deployment).
+
+    ``items``: ``{"id", "key", "canon_key", "force"}`` per vehicle. Each vehicle is its own
+    task run (retried on its own, failing alone); the completer, and so any model weights,
+    is built once per process (:func:`zvec_core.complete.get_completer` caches it), not once
+    per vehicle. Ends Failed, naming the vehicles that failed, if any did: Retry in the UI (or
+    ``prefect flow-run retry``) then redoes those only — the others are cache hits — and the
+    next scan run takes every result from the store.
+    """
     s = ArtifactStore(store)
-    return _run(complete_instance, s, key, canon_key, config)[0]
+    futures = {}
+    for item in items:
+        fn = (complete_instance.with_options(refresh_cache=True) if item.get("force")
+              else fresh(complete_instance, s, item["key"]))
+        futures[item["id"]] = fn.submit(store, item["key"], item["canon_key"], config)
+    failed = {}
+    for iid, fut in futures.items():
+        fut.wait()
+        if not fut.state.is_completed():
+            try:
+                fut.result()
+                failed[iid] = fut.state.message or fut.state.name
+            except Exception as exc:
+                failed[iid] = f"{type(exc).__name__}: {exc}"
+    if failed:
+        from prefect.states import Failed
+
+        return Failed(message="; ".join(f"vehicle {k}: {v}" for k, v in sorted(failed.items())))
+    return {str(i["id"]): i["key"] for i in items}
 
 
 @task(name="complete-on-gpu-pool")
-def complete_via_deployment(deployment: str, store: str, key: str, canon_key: str, config: dict) -> str:
-    """One ``complete-instance`` deployment run; raises unless it completed (a failed
-    child must not count as done)."""
+def complete_via_deployment(deployment: str, store: str, items: list[dict], config: dict) -> dict:
+    """One ``complete-vehicles`` deployment run for a batch; returns ``{id: error}`` for the
+    vehicles whose artifact is not in the store afterwards (empty when all completed). The
+    store, not the child's state, decides: a child that failed half-way still delivered the
+    vehicles it finished."""
     from prefect.deployments import run_deployment
 
-    run = run_deployment(deployment, parameters={"store": store, "key": key, "canon_key": canon_key,
-                                                 "config": config}, timeout=None,
-                         poll_interval=2)
-    if run.state is None or not run.state.is_completed():
-        raise RuntimeError(f"complete-instance run {run.name} ended {run.state.name if run.state else 'unknown'}")
-    return key
+    run = run_deployment(deployment, parameters={"store": store, "items": items, "config": config},
+                         timeout=None, poll_interval=1)
+    st = ArtifactStore(store)
+    state = run.state
+    why = (state.message if state is not None and state.message else
+           f"{run.name} ended {state.name if state else 'unknown'}")
+    errors = {}
+    for item in items:
+        if not st.verify(item["key"]):
+            mine = [p.split(": ", 1)[1] for p in why.split("; ") if p.startswith(f"vehicle {item['id']}: ")]
+            errors[item["id"]] = f"{mine[0] if mine else why} (complete-vehicles run {run.name})"
+    return errors
 
 
 # One thread per core by default: in-process completions do not gain from more threads.
@@ -106,7 +144,8 @@ WORKERS = worker_threads()
 
 
 @flow(name="scan", log_prints=True, task_runner=ThreadPoolTaskRunner(max_workers=WORKERS))
-def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None = None) -> dict:
+def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None = None,
+              redo: list[int] | None = None) -> dict:
     """Complete every parked vehicle of one scan; writes the run directory ``out``.
 
     First the preflight check (a deployment run on a worker fails here in seconds, with the
@@ -116,10 +155,77 @@ def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None
     with stage("preflight", scan):
         cfg, _ = preflight(scan, out, config or {}, store)
     with run_lock(out):
-        return _scan(scan, out, cfg, store)
+        return _scan(scan, out, cfg, store, redo)
 
 
-def _scan(scan: str, out: str, cfg: RunConfig, store: str) -> dict:
+def _complete(st: ArtifactStore, canon: dict[int, str], conf: dict, cfg: RunConfig,
+              redo: set[int], logger) -> tuple[dict, dict]:
+    """Complete every vehicle, in threads here or in batches on the GPU pool; returns the
+    vehicle records for the outputs and ``{id: error}`` of those that failed."""
+    progress = create_progress_artifact(0.0, description="vehicles completed")
+    vehicles, failed, items = {}, {}, []
+    for iid, ck in canon.items():
+        meta = st.meta(ck)  # the ground under the vehicle is an input of its completion
+        key = stage_key("complete", conf["complete"], meta["points_sha256"], repr(meta.get("ground_y")))
+        vehicles[iid] = {"id": iid, "canon_key": ck, "done_key": None, "cache": "miss"}
+        items.append({"id": iid, "key": key, "canon_key": ck, "force": iid in redo})
+
+    def done(item, cached, error=None):
+        v = vehicles[item["id"]]
+        if error is None:
+            v.update(done_key=item["key"], cache="hit" if cached else "miss",
+                     seconds=st.meta(item["key"]).get("seconds"))
+        else:
+            v["error"] = failed[item["id"]] = error
+            logger.error("vehicle %d failed: %s", item["id"], error)
+
+    # done before (artifact in the store, verified): no task run, no child run for these
+    hits = {i["id"]: (not i["force"]) and st.verify(i["key"]) for i in items}
+    for item in items:
+        if hits[item["id"]]:
+            done(item, True)
+    todo = [i for i in items if not hits[i["id"]]]
+    n_done = len(items) - len(todo)
+    if cfg.fanout == "gpu-pool":
+        batches = [todo[b::cfg.gpu_batches] for b in range(min(cfg.gpu_batches, len(todo)))]
+        futures = {complete_via_deployment.submit(cfg.deployment, st.url, batch, conf["complete"]): batch
+                   for batch in batches}
+        for fut in as_completed(list(futures)):
+            batch = futures[fut]
+            fut.wait()
+            try:
+                errors = fut.result()
+            except Exception as exc:  # the child run could not even be started
+                errors = {i["id"]: f"{type(exc).__name__}: {exc}" for i in batch}
+            for item in batch:
+                done(item, hits[item["id"]], errors.get(item["id"]))
+            n_done += len(batch)
+            update_progress_artifact(progress, 100.0 * n_done / max(len(items), 1))
+        return vehicles, failed
+
+    futures = {}
+    for item in todo:
+        fn = complete_instance.with_options(refresh_cache=True)  # the store has no valid result
+        futures[fn.submit(st.url, item["key"], item["canon_key"], conf["complete"])] = item
+    for fut in as_completed(list(futures)):
+        item = futures[fut]
+        fut.wait()
+        state = fut.state
+        if state.is_completed():
+            done(item, state.name == "Cached")
+        else:
+            try:
+                fut.result()
+                err = state.message or state.name
+            except Exception as exc:  # the vehicle's own error, for the manifest
+                err = f"{type(exc).__name__}: {exc}"
+            done(item, False, err)
+        n_done += 1
+        update_progress_artifact(progress, 100.0 * n_done / max(len(items), 1))
+    return vehicles, failed
+
+
+def _scan(scan: str, out: str, cfg: RunConfig, store: str, redo=None) -> dict:
     logger = get_run_logger()
     conf = cfg.model_dump()
     st = ArtifactStore(store)
@@ -146,39 +252,7 @@ def _scan(scan: str, out: str, cfg: RunConfig, store: str) -> dict:
         )(st.url, batch, scan_key, seg_key, canon, conf["normalize"], pre_key, return_state=True)
         canon = {int(k): v for k, v in state.result().items()}
     with stage("complete"):
-        progress = create_progress_artifact(0.0, description="vehicles completed")
-        vehicles, failed = {}, {}
-        futures = {}
-        for iid, ck in canon.items():
-            meta = st.meta(ck)  # the ground under the vehicle is an input of its completion
-            key = stage_key("complete", conf["complete"], meta["points_sha256"], repr(meta.get("ground_y")))
-            vehicles[iid] = {"id": iid, "canon_key": ck, "done_key": None, "cache": "miss"}
-            if cfg.fanout == "gpu-pool":
-                hit = st.verify(key)
-                fut = complete_via_deployment.submit(cfg.deployment, st.url, key, ck, conf["complete"])
-            else:
-                hit = None
-                fut = fresh(complete_instance, st, key).submit(st.url, key, ck, conf["complete"])
-            futures[fut] = (iid, key, hit)
-        for n, fut in enumerate(as_completed(list(futures)), start=1):
-            iid, key, hit = futures[fut]
-            fut.wait()
-            state = fut.state
-            if state.is_completed():
-                vehicles[iid]["done_key"] = key
-                cached = state.name == "Cached" if hit is None else hit
-                vehicles[iid]["cache"] = "hit" if cached else "miss"
-                vehicles[iid]["seconds"] = st.meta(key).get("seconds")
-            else:
-                try:
-                    fut.result()
-                    err = state.message or state.name
-                except Exception as exc:  # the vehicle's own error, for the manifest
-                    err = f"{type(exc).__name__}: {exc}"
-                vehicles[iid]["error"] = err
-                failed[iid] = err
-                logger.error("vehicle %d failed: %s", iid, err)
-            update_progress_artifact(progress, 100.0 * n / max(len(futures), 1))
+        vehicles, failed = _complete(st, canon, conf, cfg, set(redo or ()), logger)
 
     stage_seconds = {
         "load": {"seconds": st.meta(scan_key).get("seconds")},

@@ -54,6 +54,9 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
         write_json(out_p / "manifest.json", reused)
         write_report(out_p, reused)
         return reused
+    fetched = _from_store(store, out_p, outputs_key, vehicles, input_doc)
+    if fetched is not None:  # this very run was written before, into another OUT
+        return fetched
     scan = store.get_cloud(scan_key)
     record = PreprocessRecord.model_validate_json(store.get_bytes(pre_key, "record.json"))
     cleaned_rows = store.get_cloud(pre_key).index
@@ -87,7 +90,7 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
                "background_points": len(background), "outliers_removed": len(outliers),
                "cache_hits": sum(d["cache"] == "hit" for d in docs),
                "cleaned_points": len(cleaned_rows)}
-    manifest = {"schema": SCHEMA, "input": input_doc, "config": config,
+    manifest = {"schema": SCHEMA, "input": input_doc, "config": config, "store": store_url,
                 "stages": {**stage_seconds, "preprocess": _preprocess_stage(stage_seconds, record)},
                 "instances": docs, "summary": summary,
                 "files": {"scene": f"scene_completed.{ext}", "report": "report.html",
@@ -97,6 +100,35 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
     files = {p.relative_to(out_p).as_posix(): _sha(p) for p in sorted(out_p.rglob("*"))
              if p.is_file() and p.name not in _VOLATILE}
     write_json(out_p / _STAMP, {"key": outputs_key, "files": files})
+    # the run directory itself, by its key: a rerun into a new OUT (a nightly or CI job)
+    # copies it instead of rebuilding the scene, LAZ, pictures and metrics
+    store.put_files(outputs_key, {**{rel: out_p / rel for rel in files},
+                                  "manifest.json": out_p / "manifest.json"})
+    return manifest
+
+
+def _from_store(store: ArtifactStore, out: Path, key: str, vehicles: list[dict],
+                input_doc: dict) -> dict | None:
+    """The run directory of ``key`` copied from the store into ``out`` (whatever an
+    earlier run left there is replaced), with this run's input and cache fields; None if
+    the store does not hold it intact."""
+    if not store.verify(key):
+        return None
+    try:  # an earlier, different run's files go first (the preflight let only ours in)
+        old = json.loads((out / _STAMP).read_text())
+        for rel in old.get("files", {}):
+            (out / rel).unlink(missing_ok=True)
+    except (OSError, json.JSONDecodeError):
+        pass
+    rec = store.record(key)
+    store.get_files(key, out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["input"], manifest["store"] = input_doc, store.url
+    manifest = _with_cache_fields(manifest, vehicles)
+    write_json(out / "manifest.json", manifest)
+    write_report(out, manifest)
+    sums = {rec["names"][n]: d for n, d in rec["files"].items() if rec["names"][n] != "manifest.json"}
+    write_json(out / _STAMP, {"key": key, "files": sums})
     return manifest
 
 
@@ -126,7 +158,8 @@ def _write_vehicle(store: ArtifactStore, out_p: Path, scan: PointCloud, inst: di
     write_cloud(out_p / base / "canonical_completed.ply", PointCloud(done.xyz, attributes=gen_attrs))
     completed = PointCloud(np.concatenate([scan.xyz[rows], generated]), origin=scan.origin,
                            attributes={"completed": np.r_[np.zeros(len(rows), np.uint8),
-                                                          np.ones(len(generated), np.uint8)]})
+                                                          np.ones(len(generated), np.uint8)]},
+                           meta={k: scan.meta[k] for k in ("crs",) if k in scan.meta})
     write_cloud(out_p / base / "completed.ply", completed)
     picture = Path("figures") / f"vehicle_{inst['id']}.png"
     save_vehicle(out_p / picture, done.xyz, done.attributes["generated"].astype(bool))
@@ -171,6 +204,10 @@ def _reuse(out: Path, key: str, vehicles: list[dict]) -> dict | None:
         p = out / rel
         if not p.is_file() or _sha(p) != digest:
             return None
+    return _with_cache_fields(manifest, vehicles)
+
+
+def _with_cache_fields(manifest: dict, vehicles: list[dict]) -> dict:
     cache = {v["id"]: v.get("cache") for v in vehicles}
     for doc in manifest["instances"]:
         if doc["status"] in ("completed", "failed") and doc["id"] in cache:

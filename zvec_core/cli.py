@@ -618,6 +618,62 @@ def _stage_progress(status, scan: Path):
         flow_logger.removeHandler(handler)
 
 
+@app.command()
+def retry(
+    rundir: Path = typer.Argument(..., help="Run directory of an earlier `zvec run` (its manifest.json)."),
+    vehicle: Optional[list[int]] = typer.Option(None, "--vehicle", "-v", help="Vehicle id to recompute (repeat for several); default: the failed ones."),
+    store: Optional[str] = typer.Option(None, help="Artifact store (default: the one the run used)."),
+) -> None:
+    """Redo the failed (or the named) vehicles of a run, and nothing else.
+
+    Reads the run's manifest (input, settings, store), recomputes only those vehicles'
+    completions — every other stage and vehicle comes from the store — and rewrites the
+    scene, manifest and report. Exit 1 if a vehicle still fails.
+    """
+    manifest_path = rundir / "manifest.json"
+    try:
+        doc = json.loads(manifest_path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{rundir}: not a ZVeC run directory (no manifest.json)") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{manifest_path}: cannot read ({exc})") from None
+    known = {d["id"]: d["status"] for d in doc.get("instances", []) if d.get("status") != "rejected"}
+    if vehicle:
+        unknown = sorted(set(vehicle) - set(known))
+        if unknown:
+            raise ConfigError(f"{rundir}: no vehicle {', '.join(map(str, unknown))} in this run "
+                              f"(vehicles: {', '.join(map(str, sorted(known))) or 'none'})")
+        redo = sorted(set(vehicle))
+    else:
+        redo = sorted(i for i, st in known.items() if st == "failed")
+        if not redo:
+            console.print(f"nothing to retry: all {len(known)} vehicles of {rundir} completed "
+                          "(name some with --vehicle to recompute them)")
+            return
+    scan = Path(doc["input"]["path"])
+    store = store or doc.get("store") or _default_store()
+    from .preflight import preflight
+
+    cfg, _ = preflight(scan, rundir, doc.get("config") or {}, store)
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    from flows.scan import VehiclesFailed, scan_flow
+
+    from .logfile import quiet_console
+
+    quiet_console()
+    t0 = time.perf_counter()
+    console.print(f"retrying vehicle{'s' if len(redo) > 1 else ''} {', '.join(map(str, redo))} of {rundir}")
+    try:
+        with console.status(f"[bold]retrying on {scan}…", spinner="dots") as status, \
+                _stage_progress(status, scan):
+            manifest = scan_flow(str(scan), str(rundir), cfg.model_dump(), store, redo)
+    except VehiclesFailed as exc:
+        _print_run(exc.manifest, rundir, time.perf_counter() - t0)
+        err_console.print(f"zvec: {exc}", markup=False)
+        raise typer.Exit(1)
+    _print_run(manifest, rundir, time.perf_counter() - t0)
+
+
 def _print_run(manifest: dict, out: Path, seconds: float) -> None:
     s = manifest["summary"]
     console.print(f"[green]{s['completed']} vehicles completed[/], {s['failed']} failed, "

@@ -307,5 +307,8 @@ class RunConfig(_Stage):
     fanout: Literal["in-process", "gpu-pool"] = Field(
         "in-process", description="per-vehicle completion: threads here, or runs of the complete-instance deployment"
     )
-    deployment: str = Field("complete-instance/zvec-complete-instance", description="gpu-pool deployment name")
+    deployment: str = Field("complete-vehicles/zvec-complete-vehicles", description="gpu-pool deployment name")
+    gpu_batches: int = Field(
+        1, ge=1, description="gpu-pool: child runs per scan, each completing its share of the vehicles "
+        "in one process (set to the number of GPUs)")
 

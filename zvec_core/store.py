@@ -75,6 +75,40 @@ class ArtifactStore:
         self._atomic(f"{d}/{RECORD}", json.dumps(record, indent=1, default=str).encode())
         return key
 
+    def put_files(self, key: str, files: dict[str, str | os.PathLike], meta: dict | None = None) -> str:
+        """Store local files (relative name → path, names may hold "/") as artifact ``key``,
+        streamed (a scene of hundreds of MB is never held in memory); returns ``key``."""
+        d = self._dir(key)
+        self.fs.makedirs(d, exist_ok=True)
+        sums, names = {}, {}
+        for i, (rel, local) in enumerate(sorted(files.items())):
+            name = f"f{i:05d}"
+            sums[name], names[name] = _file_sha256(local), rel
+            tmp = f"{d}/{name}.tmp-{uuid.uuid4().hex[:8]}"
+            self.fs.put_file(str(local), tmp)
+            self.fs.mv(tmp, f"{d}/{name}")
+        record = {"key": key, "files": sums, "names": names, "meta": meta or {}}
+        self._atomic(f"{d}/{RECORD}", json.dumps(record, indent=1, default=str).encode())
+        return key
+
+    def get_files(self, key: str, dest: str | os.PathLike) -> dict[str, Path]:
+        """Copy artifact ``key``'s files (stored by :meth:`put_files`) under ``dest``, each
+        written atomically; returns relative name → path. Verify the artifact first."""
+        rec = self.record(key) or {}
+        out = {}
+        for name, rel in rec.get("names", {}).items():
+            target = Path(dest) / rel
+            target.parent.mkdir(parents=True, exist_ok=True)
+            tmp = target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex[:8]}")
+            try:
+                self.fs.get_file(self.path(key, name), str(tmp))
+                os.replace(tmp, target)
+            finally:
+                if tmp.exists():
+                    tmp.unlink()
+            out[rel] = target
+        return out
+
     def _atomic(self, path: str, data: bytes) -> None:
         tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
         with self.fs.open(tmp, "wb") as f:
@@ -106,9 +140,12 @@ class ArtifactStore:
             return False
         for name, digest in rec["files"].items():
             try:
+                h = hashlib.sha256()
                 with self.fs.open(self.path(key, name), "rb") as f:
-                    if hashlib.sha256(f.read()).hexdigest() != digest:
-                        return False
+                    while block := f.read(1 << 22):
+                        h.update(block)
+                if h.hexdigest() != digest:
+                    return False
             except (FileNotFoundError, OSError):
                 return False
         return True
@@ -133,6 +170,14 @@ class ArtifactStore:
     def meta(self, key: str) -> dict:
         rec = self.record(key)
         return rec["meta"] if rec else {}
+
+
+def _file_sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 22):
+            h.update(block)
+    return h.hexdigest()
 
 
 def json_bytes(doc: dict) -> bytes:

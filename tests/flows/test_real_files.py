@@ -99,6 +99,10 @@ def test_zvec_run_over_the_real_file_corpus(corpus, tmp_path):
     twin, _ = tree.query(scene.world[measured][differ], k=2)
     assert len(differ) < 0.01 * len(row) and (twin[:, 1] < 1e-6).all()
     assert (~measured).sum() > 1000
+    # the vehicles' own files carry the CRS as WKT too (scene coordinates)
+    inst = next(i for i in g["instances"] if i["status"] == "completed")
+    for rel in (inst["files"]["partial"], inst["files"]["completed"]):
+        assert read_cloud(tmp_path / "runs" / "garage_crs" / rel).meta["crs"]["wkt"] == src.meta["crs"]["wkt"]
     # every LAS version / point format came through with its CRS
     for name, m in outcomes.items():
         if name.startswith("v1"):

@@ -132,8 +132,9 @@ def test_damaged_cache_is_recomputed(garage, tmp_path):
 
 
 def test_gpu_pool_fanout_through_a_served_deployment(garage, tmp_path):
-    """``fanout = "gpu-pool"``: one complete-instance deployment run per vehicle, served
-    here on CPU by ``flow.serve`` in a subprocess against the test server."""
+    """``fanout = "gpu-pool"``: ``gpu_batches`` complete-vehicles deployment runs, each a
+    batch of vehicles in one process, served here on CPU by ``flow.serve`` in a subprocess
+    against the test server."""
     import os
     import time
 
@@ -146,25 +147,27 @@ def test_gpu_pool_fanout_through_a_served_deployment(garage, tmp_path):
     env = {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value(),
            "PREFECT_RUNNER_POLL_FREQUENCY": "1", "PYTHONPATH": str(ROOT)}
     server = subprocess.Popen(
-        [sys.executable, "-c", "from flows.scan import complete_instance_flow as f; "
-         "f.serve(name='zvec-complete-instance', limit=2)"],
+        [sys.executable, "-c", "from flows.scan import complete_vehicles_flow as f; "
+         "f.serve(name='zvec-complete-vehicles', limit=2)"],
         env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         with get_client(sync_client=True) as client:
             for _ in range(120):
                 try:
-                    client.read_deployment_by_name("complete-instance/zvec-complete-instance")
+                    client.read_deployment_by_name("complete-vehicles/zvec-complete-vehicles")
                     break
                 except Exception:
                     time.sleep(0.5)
         store = str(tmp_path / "store")
-        m = scan_flow(str(scan), str(tmp_path / "run"), {"fanout": "gpu-pool"}, store)
+        m = scan_flow(str(scan), str(tmp_path / "run"), {"fanout": "gpu-pool", "gpu_batches": 2}, store)
         assert m["summary"]["completed"] >= 5 and m["summary"]["failed"] == 0
         assert m["stages"]["complete"]["fanout"] == "gpu-pool"
         with get_client(sync_client=True) as client:
             runs = client.read_flow_runs()
-        children = [r for r in runs if r.parameters.get("canon_key")]
-        assert len(children) == m["summary"]["completed"]
+        children = [r for r in runs if r.parameters.get("items")]
+        assert len(children) == 2  # two batches, not a run per vehicle
+        assert sorted(i["id"] for r in children for i in r.parameters["items"]) == sorted(
+            d["id"] for d in m["instances"] if d["status"] == "completed")
         assert all(r.state.is_completed() for r in children)
     finally:
         server.terminate()
@@ -231,3 +234,163 @@ def test_flow_preflight_refuses_before_any_stage(garage, tmp_path):
     assert not store.exists() or not any(store.rglob("_artifact.json"))
     with pytest.raises(Exception, match="unknown setting segment.colour"):
         scan_flow(str(scan), str(tmp_path / "run"), {"segment": {"colour": "red"}}, str(store))
+
+
+def test_rerun_into_a_new_folder_copies_the_run_directory_from_the_store(garage, tmp_path, monkeypatch):
+    """What a nightly or CI job does: the same scan into a new OUT. The run directory is
+    taken from the store by its key (not recomposed, rewritten and re-scored)."""
+    import tasks.outputs
+    from flows.scan import scan_flow
+
+    _, scan = garage
+    store = str(tmp_path / "store")
+    m1 = scan_flow(str(scan), str(tmp_path / "first"), None, store)
+
+    def boom(*a, **k):
+        raise AssertionError("the scene was recomposed")
+
+    monkeypatch.setattr(tasks.outputs, "recompose", boom)
+    monkeypatch.setattr(tasks.outputs, "save_vehicle", boom)
+    m2 = scan_flow(str(scan), str(tmp_path / "nightly"), None, store)
+    assert _files(tmp_path / "first") == _files(tmp_path / "nightly")
+    assert m2["summary"] == {**m1["summary"], "cache_hits": m1["summary"]["completed"]}
+    assert m2["store"] == store and m2["input"]["path"] == str(scan)
+    _check_run(tmp_path / "nightly")
+    (tmp_path / "nightly" / "scene_completed.laz").write_bytes(b"damaged")
+    monkeypatch.undo()
+    scan_flow(str(scan), str(tmp_path / "nightly"), None, store)  # damaged OUT: copied again
+    assert _files(tmp_path / "first") == _files(tmp_path / "nightly")
+
+
+def test_zvec_retry_redoes_the_failed_or_named_vehicles_only(garage, tmp_path, monkeypatch, capsys):
+    import flows.scan
+    from zvec_core.cli import main
+    from zvec_core.complete import _prior
+
+    _, scan = garage
+    store, run = str(tmp_path / "store"), tmp_path / "run"
+    original = _prior.PriorCompleter.complete
+    doomed = []
+
+    def flaky(self, partial, ground=None):
+        if not doomed:
+            doomed.append(len(partial))
+        if len(partial) == doomed[0]:
+            raise RuntimeError("injected failure")
+        return original(self, partial, ground)
+
+    monkeypatch.setattr(_prior.PriorCompleter, "complete", flaky)
+    monkeypatch.setattr(flows.scan, "complete_instance",
+                        flows.scan.complete_instance.with_options(retries=0))
+
+    def zvec(*argv):
+        with pytest.raises(SystemExit) as info:
+            main([str(a) for a in argv])
+        out = capsys.readouterr()
+        return info.value.code or 0, out.out, out.err
+
+    code, _, err = zvec("run", scan, "--out", run, "--store", store)
+    assert code == 1 and "1 vehicle(s) failed" in err
+    failed = [d["id"] for d in json.loads((run / "manifest.json").read_text())["instances"]
+              if d["status"] == "failed"]
+    monkeypatch.setattr(_prior.PriorCompleter, "complete", original)
+    code, out, err = zvec("retry", run)
+    assert code == 0, err
+    assert f"retrying vehicle {failed[0]} of" in out
+    m = json.loads((run / "manifest.json").read_text())
+    assert m["summary"]["failed"] == 0
+    assert [d["id"] for d in m["instances"] if d["cache"] == "miss"] == failed
+    _check_run(run)
+    code, out, _ = zvec("retry", run)
+    assert code == 0 and "nothing to retry" in out
+    other = next(d["id"] for d in m["instances"] if d["status"] == "completed" and d["id"] != failed[0])
+    code, out, err = zvec("retry", run, "--vehicle", other)
+    assert code == 0, err
+    m = json.loads((run / "manifest.json").read_text())
+    assert [d["id"] for d in m["instances"] if d["cache"] == "miss"] == [other]
+    code, _, err = zvec("retry", run, "--vehicle", 999)
+    assert code == 2 and "no vehicle 999 in this run" in err
+
+
+_FLAKY_SITE = '''
+import os
+from zvec_core.complete import _prior
+
+_original = _prior.PriorCompleter.complete
+
+def _flaky(self, partial, ground=None):
+    # vehicles with an odd number of points fail until the marker file appears
+    if len(partial) % 2 and not os.path.exists(os.environ["ZVEC_TEST_HEALED"]):
+        raise RuntimeError("injected GPU failure")
+    return _original(self, partial, ground)
+
+_prior.PriorCompleter.complete = _flaky
+'''
+
+
+def test_ui_retry_of_a_failed_child_run_then_the_scan_takes_its_results(garage, tmp_path):
+    """The UI path: a vehicle fails inside a complete-vehicles batch (alone: the others of
+    the batch complete), the scan run reports it; Retry on the child run (here `prefect
+    flow-run retry`, what the UI's button does) redoes only that vehicle, and the next scan
+    run takes every result from the store."""
+    import os
+    import time
+
+    from prefect.client.orchestration import get_client
+    from prefect.settings import PREFECT_API_URL
+
+    from flows.scan import VehiclesFailed, scan_flow
+
+    _, scan = garage
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(_FLAKY_SITE)  # runs in every child process too
+    healed = tmp_path / "healed"
+    env = {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value(),
+           "PREFECT_RUNNER_POLL_FREQUENCY": "1", "PYTHONPATH": f"{site}{os.pathsep}{ROOT}",
+           "ZVEC_TEST_HEALED": str(healed)}
+    server = subprocess.Popen(
+        [sys.executable, "-c", "from flows.scan import complete_vehicles_flow as f; "
+         "f.serve(name='zvec-complete-vehicles', limit=1)"],
+        env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        with get_client(sync_client=True) as client:
+            for _ in range(120):
+                try:
+                    client.read_deployment_by_name("complete-vehicles/zvec-complete-vehicles")
+                    break
+                except Exception:
+                    time.sleep(0.5)
+        store = str(tmp_path / "store")
+        config = {"fanout": "gpu-pool", "complete": {"prior": {"fit_iterations": 19}}}
+        with pytest.raises(VehiclesFailed) as info:
+            scan_flow(str(scan), str(tmp_path / "run"), config, store)
+        m1 = info.value.manifest
+        failed = {d["id"] for d in m1["instances"] if d["status"] == "failed"}
+        assert failed and m1["summary"]["completed"] >= 1  # failed alone inside the batch
+        assert all("injected GPU failure" in d["reason"] for d in m1["instances"] if d["id"] in failed)
+        with get_client(sync_client=True) as client:
+            child = next(r for r in client.read_flow_runs() if r.parameters.get("items")
+                         and r.parameters["config"]["prior"]["fit_iterations"] == 19)
+            assert child.state.is_failed()
+        healed.write_text("ok")
+        res = subprocess.run([sys.executable, "-m", "prefect", "flow-run", "retry", str(child.id)],
+                             env=env, cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, res.stdout + res.stderr
+        with get_client(sync_client=True) as client:
+            for _ in range(240):
+                state = client.read_flow_run(child.id).state
+                if state.is_final() and not state.is_failed() or state.is_completed():
+                    break
+                time.sleep(0.5)
+            assert client.read_flow_run(child.id).state.is_completed()
+        m2 = scan_flow(str(scan), str(tmp_path / "run"), config, store)
+        assert m2["summary"]["failed"] == 0
+        assert all(d["cache"] == "hit" for d in m2["instances"] if d["status"] == "completed")
+        with get_client(sync_client=True) as client:  # the rerun started no new child
+            children = [r for r in client.read_flow_runs() if r.parameters.get("items")
+                        and r.parameters["config"]["prior"]["fit_iterations"] == 19]
+        assert len(children) == 1  # the failed one, retried in place
+    finally:
+        server.terminate()
+        server.wait(timeout=30)

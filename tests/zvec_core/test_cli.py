@@ -30,7 +30,7 @@ def test_help_lists_the_commands():
     assert result.exit_code == 0
     commands = set(typer.main.get_command(app).commands)
     # every command that exists works (tests below); later ones are added when they do
-    assert commands == {"ablation", "check", "complete", "config", "demo", "eval", "info", "models",
+    assert commands == {"ablation", "check", "complete", "config", "demo", "eval", "info", "models", "retry",
                         "preprocess", "robustness", "run", "segment", "synth", "synth-vehicle"}
     for command in commands:
         assert command in result.output

@@ -11,6 +11,7 @@ completer returns them first, followed by the points it generated, with a per-po
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -52,7 +53,21 @@ class IdentityCompleter:
 
 
 def get_completer(config: CompleteConfig | None = None) -> Completer:
+    """The completer of ``config``, built once per process and configuration (a backend
+    with model weights loads them once, not once per vehicle)."""
     config = config or CompleteConfig()
+    key = config.model_dump_json()
+    with _LOCK:
+        if key not in _COMPLETERS:
+            _COMPLETERS[key] = _build(config)
+        return _COMPLETERS[key]
+
+
+_COMPLETERS: dict[str, "Completer"] = {}
+_LOCK = threading.Lock()
+
+
+def _build(config: CompleteConfig) -> Completer:
     if config.backend == "none":
         return IdentityCompleter()
     if config.backend == "prior":
