@@ -14,3 +14,10 @@ __all__ += ["PartialVehicle", "VIEWS", "make_partial_vehicle"]
 from ._truth import GroundTruth, load_truth, save_scan, sidecar_paths  # noqa: E402
 
 __all__ += ["GroundTruth", "load_truth", "save_scan", "sidecar_paths"]
+
+# the second generator (shares no shape code with the first or with the completer) and its
+# frozen tune / report splits
+from ._level import LEVEL_CLASSES, LevelConfig, make_level  # noqa: E402
+from .splits import split_scenes  # noqa: E402
+
+__all__ += ["LEVEL_CLASSES", "LevelConfig", "make_level", "split_scenes"]

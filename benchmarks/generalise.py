@@ -1,0 +1,132 @@
+"""How the method does on worlds it was not tuned on: the second generator's frozen
+``tune`` and ``report`` splits, and real car scans with known holes.
+
+    .venv/bin/python -m benchmarks.generalise [--quick]
+
+1. Segmentation (default classical backend, the run's default settings) per split and per
+   scene family: instance precision / recall / mean IoU at IoU ≥ 0.5, over the points that
+   reached segmentation.
+2. Completion (prior backend, the floor given as in the pipeline) of every vehicle of those
+   scenes cut out by its true label, against its true surface, per split and per body
+   family: CD-L1 of the completion ÷ CD-L1 of the scan (GenPC's CD-L1), F@5 cm, and the
+   precision of the *generated* points (share within 5 cm of the true surface).
+3. The real-scan hole-filling table (``benchmarks/holes.py``).
+
+The report split is never used to choose a parameter. ``--quick``: one scene per family,
+fewer bays and vehicles, five real scans (a few minutes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from zvec_core.bev import rasterize
+from zvec_core.complete import get_completer
+from zvec_core.config import FilterConfig, SegmentConfig
+from zvec_core.instances import lift_and_filter
+from zvec_core.metrics import chamfer_l1_genpc, fscore, instance_scores
+from zvec_core.normalize import normalize
+from zvec_core.preprocess import preprocess
+from zvec_core.segment import get_segmenter
+from zvec_core.synth._level import make_level
+from zvec_core.synth.splits import split_scenes
+
+from . import holes
+from ._util import markdown_table
+
+TAU = 0.05
+
+
+def segment_scene(g) -> dict:
+    cfg = SegmentConfig()
+    cleaned, rec = preprocess(g.cloud)
+    bev = rasterize(cleaned.xyz, rec.ground, resolution=cfg.resolution)
+    inst = lift_and_filter(cleaned.xyz, bev, get_segmenter(cfg).segment(bev), rec.ground, FilterConfig())
+    accepted = [cleaned.index[i.indices] for i in inst if i.accepted]
+    return instance_scores(accepted, g.label, domain=cleaned.index)
+
+
+def complete_vehicles(g, limit: int | None, min_points: int = 300) -> list[dict]:
+    prior, out = get_completer(), []
+    vehicles = [v for v in g.vehicles if v["n_points"] >= min_points][:limit]
+    for v in vehicles:
+        pts = g.cloud.xyz[g.label == v["id"]]
+        truth = g.surfaces[v["id"]]
+        can, t = normalize(pts)
+        done = prior.complete(can, ground=t.ground_height(pts, np.array([0.0, 0.0, 1.0]), 0.0))
+        full = t.inverse(done.points)
+        gen = full[done.generated]
+        base = chamfer_l1_genpc(pts, truth)
+        out.append({"family": v["family"], "ratio": chamfer_l1_genpc(full, truth) / base,
+                    "f": fscore(full, truth, TAU)["fscore"],
+                    "gen_precision": fscore(gen, truth, TAU)["precision"] if len(gen) else float("nan"),
+                    "seen": v["seen_fraction"], "length": v["length"]})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--per-family", type=int, default=None)
+    args = ap.parse_args()
+    per_family = args.per_family or (1 if args.quick else 2)
+    bays = 5 if args.quick else 8
+    limit = 4 if args.quick else None
+    seg = defaultdict(list)
+    comp = defaultdict(list)
+    t0 = time.perf_counter()
+    for split in ("tune", "report"):
+        for scene in split_scenes(split, per_family, bays=bays):
+            g = make_level(scene.config)
+            s = segment_scene(g)
+            seg[(split, scene.family)].append(s)
+            seg[(split, "all")].append(s)
+            for c in complete_vehicles(g, limit):
+                comp[(split, c["family"])].append(c)
+                comp[(split, "all")].append(c)
+    print(f"second generator: {per_family} scene(s) per family and split, {bays} bays per row "
+          f"({time.perf_counter() - t0:.0f} s)\n")
+    print("### Segmentation (classical, defaults)\n")
+    rows = []
+    families = sorted({f for _, f in seg if f != "all"}) + ["all"]
+    for fam in families:
+        row = [fam]
+        for split in ("tune", "report"):
+            ss = seg[(split, fam)]
+            tp, npred, ntruth = (sum(s[k] for s in ss) for k in ("tp", "n_predicted", "n_truth"))
+            ious = [m[2] for s in ss for m in s["matches"]]
+            row += [f"{tp / max(npred, 1):.3f} / {tp / max(ntruth, 1):.3f}",
+                    f"{np.mean(ious):.3f}" if ious else "—", f"{ntruth}"]
+        rows.append(row)
+    print(markdown_table(["scene family", "tune P / R", "tune mIoU", "tune vehicles",
+                          "report P / R", "report mIoU", "report vehicles"], rows))
+    print("\n### Completion (prior, floor given) against the true surface, medians\n")
+    rows = []
+    bodies = sorted({f for _, f in comp if f != "all"}) + ["all"]
+    for fam in bodies:
+        row = [fam]
+        for split in ("tune", "report"):
+            cs = comp.get((split, fam), [])
+            if not cs:
+                row += ["—"] * 4
+                continue
+            med = lambda k: float(np.nanmedian([c[k] for c in cs]))  # noqa: E731
+            row += [f"{med('ratio'):.2f}×", f"{med('f'):.3f}", f"{med('gen_precision'):.3f}", len(cs)]
+        rows.append(row)
+    print(markdown_table(["body family", "tune CD-L1 ratio", "tune F@5cm", "tune generated P@5cm", "tune n",
+                          "report CD-L1 ratio", "report F@5cm", "report generated P@5cm", "report n"], rows))
+    print("\n### Real scans: hole filling (benchmarks/holes.py)\n")
+    if holes.DATA.is_dir():
+        res = holes.run(limit=5 if args.quick else None)
+        print(f"{res['scans']} real car scans, mean over scans\n")
+        print(holes.table(res))
+    else:
+        print(f"(no real scans at {holes.DATA})")
+
+
+if __name__ == "__main__":
+    main()

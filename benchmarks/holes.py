@@ -1,0 +1,139 @@
+"""Real-scan hole filling: cut a known part from each real car scan, complete the rest,
+and see how much of the cut the completion puts back.
+
+    .venv/bin/python -m benchmarks.holes [--data ../shared/data/waymo_car]
+
+The real partials (Waymo, via GenPC; Y-up, largest side scaled to 1, the long axis along x
+or z) are the only benchmark with real car shapes and no generator behind it. From each
+scan, three cuts: one **end** (the last 25 % of the length along the long axis, the end
+with more points), a **ball** (radius 0.15 of the length around an observed point), one
+**side** (everything beyond the mid-plane across the width, the side with more points).
+Each backend completes what is left. Scored at τ = 1 % and 2 % of the length:
+
+- recall: share of the cut points within τ of the completion, against the same share for
+  the cut input alone (``none``);
+- precision: of the generated points nearest to the cut (their nearest point of the
+  uncut scan is a cut point), the share within τ of a real point.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ._util import markdown_table
+
+CUTS = ("end", "ball", "side")
+TAUS = (0.01, 0.02)
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "waymo_car"
+
+
+def axes(points: np.ndarray) -> tuple[int, int]:
+    """(long axis, width axis) of a Y-up scan: the longer and the shorter horizontal axis."""
+    ext = np.ptp(points, axis=0)
+    long_ax = 0 if ext[0] >= ext[2] else 2
+    return long_ax, 2 - long_ax
+
+
+def cut(points: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
+    """Mask of the points cut away (``kind`` in :data:`CUTS`)."""
+    long_ax, width_ax = axes(points)
+    length = float(np.ptp(points[:, long_ax]))
+    if kind == "end":
+        u = points[:, long_ax]
+        lo, hi = u.min() + 0.25 * length, u.max() - 0.25 * length
+        rear, front = u < lo, u > hi
+        return front if front.sum() >= rear.sum() else rear
+    if kind == "ball":
+        centre = points[rng.integers(len(points))]
+        return np.linalg.norm(points - centre, axis=1) < 0.15 * length
+    if kind == "side":
+        w = points[:, width_ax]
+        mid = 0.5 * (np.percentile(w, 1) + np.percentile(w, 99))
+        left, right = w > mid, w < mid
+        return left if left.sum() >= right.sum() else right
+    raise ValueError(kind)
+
+
+def complete_y_up(points: np.ndarray, backend: str) -> tuple[np.ndarray, np.ndarray]:
+    """(completed points, generated mask) in the scan's own frame."""
+    from zvec_core.complete import get_completer
+    from zvec_core.config import CompleteConfig, NormalizeConfig
+    from zvec_core.normalize import normalize
+
+    impl = get_completer(CompleteConfig(backend=backend))
+    can, t = normalize(points, NormalizeConfig(input_frame="y_up"))
+    done = impl.complete(can)
+    return t.inverse(done.points), done.generated
+
+
+def score(full: np.ndarray, removed: np.ndarray, completed: np.ndarray, generated: np.ndarray,
+          tau: float) -> tuple[float, float]:
+    """(recall of the cut points by ``completed``, precision of the generated points near
+    the cut); precision is NaN when nothing was generated near it."""
+    cut_pts = full[removed]
+    d, _ = cKDTree(completed).query(cut_pts)
+    recall = float(np.mean(d <= tau))
+    gen = completed[generated]
+    if len(gen) == 0:
+        return recall, float("nan")
+    _, nearest = cKDTree(full).query(gen)
+    near_cut = removed[nearest]
+    if not near_cut.any():
+        return recall, float("nan")
+    dg, _ = cKDTree(full).query(gen[near_cut])
+    return recall, float(np.mean(dg <= tau))
+
+
+def run(folder: Path = DATA, backends=("none", "prior"), seed: int = 0, limit: int | None = None) -> dict:
+    """{(cut, backend): {"recall@τ": [...], "precision@τ": [...]}} over the scans."""
+    from zvec_core.io import read_cloud
+
+    files = sorted(Path(folder).glob("*.ply"))[:limit]
+    if not files:
+        raise SystemExit(f"no .ply scans in {folder}")
+    rng = np.random.default_rng(seed)
+    out: dict = {}
+    for f in files:
+        pts = read_cloud(f).world
+        length = float(np.ptp(pts[:, axes(pts)[0]]))
+        for kind in CUTS:
+            removed = cut(pts, kind, rng)
+            kept = pts[~removed]
+            for backend in backends:
+                done, gen = complete_y_up(kept, backend)
+                row = out.setdefault((kind, backend), {})
+                for tau in TAUS:
+                    r, p = score(pts, removed, done, gen, tau * length)
+                    row.setdefault(f"recall@{tau:.0%}", []).append(r)
+                    row.setdefault(f"precision@{tau:.0%}", []).append(p)
+    return {"scans": len(files), "rows": out}
+
+
+def table(result: dict) -> str:
+    rows = []
+    for (kind, backend), r in result["rows"].items():
+        def m(key):
+            v = np.asarray(r[key], dtype=float)
+            return "—" if np.all(np.isnan(v)) else round(float(np.nanmean(v)), 3)
+
+        rows.append([kind, backend, m("recall@1%"), m("recall@2%"), m("precision@1%"), m("precision@2%")])
+    return markdown_table(["cut", "backend", "recall@1 %", "recall@2 %", "precision@1 % (generated near the cut)",
+                           "precision@2 %"], rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--limit", type=int, default=None, help="first N scans only")
+    args = ap.parse_args()
+    res = run(args.data, limit=args.limit)
+    print(f"{res['scans']} real car scans ({args.data}), mean over scans; τ in % of the length\n")
+    print(table(res))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""The second generator (issue 14): its features are real, it is deterministic, and the
+tune/report splits are disjoint."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from zvec_core.synth import _fleet as fleet
+from zvec_core.synth._level import LEVEL_CLASSES, LevelConfig, make_level
+from zvec_core.synth._mesh import triangle_normals
+from zvec_core.synth.splits import FAMILIES, split_scenes
+
+SMALL = dict(bays=4, points=400_000, surface_density=150)
+
+
+@pytest.fixture(scope="module")
+def level():
+    return make_level(LevelConfig(seed=3, negatives=6, fill=0.6, **SMALL))
+
+
+def test_every_family_is_a_closed_outward_mesh_with_its_parts():
+    rng = np.random.default_rng(0)
+    for family in fleet.FAMILIES:
+        spec = fleet.random_fleet_spec(rng, family, extras_rate=1.0)
+        body = fleet.body_mesh(spec)
+        v = body.vertices[body.triangles]
+        volume = np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6
+        assert 0.35 * spec.length * spec.width * spec.height < volume < spec.length * spec.width * spec.height
+        names = [n for _, n in fleet.parts(spec, rng)]
+        assert names.count("tyre") == 4 and names.count("mirror") == 2
+        if family == "pickup":
+            assert {"bed", "tailgate"} <= set(names)
+        if family == "van":
+            assert "door_rail" in names
+    # the arches are cut into the body: above each wheel the body's lower edge rises
+    spec = fleet.random_fleet_spec(rng, "saloon")
+    xw = fleet.wheel_x(spec)
+    assert np.all(fleet._bottom(spec, xw) > spec.wheel_radius * 1.8)
+    assert fleet._bottom(spec, np.array([0.0]))[0] == pytest.approx(spec.clearance)
+
+
+def test_sizes_span_city_cars_to_long_vans_and_pickups():
+    rng = np.random.default_rng(1)
+    big = [fleet.random_fleet_spec(rng, f, scale=(0.6, 1.0)) for f in ("van", "pickup") for _ in range(40)]
+    assert max(s.length for s in big) > 5.8  # vehicles longer than 5.8 m occur
+    assert max(s.height for s in big if s.family == "van") > 2.4
+    small = [fleet.random_fleet_spec(rng, "city", scale=(0.0, 0.6)) for _ in range(40)]
+    assert min(s.length for s in small) < 3.5
+
+
+def test_negatives_stand_in_the_band_as_background_with_their_class(level):
+    h = level.cloud.xyz[:, 2]
+    band = (h > 0.05) & (h <= 2.0)
+    codes = {LEVEL_CLASSES[k] for k in fleet.NEGATIVES}
+    neg = np.isin(level.cls, list(codes))
+    assert neg.sum() > 100 and band[neg].mean() > 0.9
+    assert np.all(level.label[neg] == -1)
+    assert len(set(np.unique(level.cls[neg]))) >= 2
+    for name in ("kerb", "ghost"):
+        assert np.any(level.cls == LEVEL_CLASSES[name]), name
+    assert np.all(level.label[level.cls == LEVEL_CLASSES["ghost"]] == -2)
+
+
+def test_vehicle_truth_is_consistent(level):
+    for v in level.vehicles:
+        pts = level.cloud.xyz[level.label == v["id"]]
+        assert len(pts) == v["n_points"]
+        if len(pts) == 0:
+            continue
+        r, t = np.asarray(v["rotation"]), np.asarray(v["translation"])
+        local = (pts - t) @ r
+        assert np.all(np.abs(local[:, 0]) <= v["length"] / 2 + 0.45)  # mirrors, spare wheel
+        assert np.all(local[:, 2] <= v["height"] + 0.45)  # roof boxes
+        surf = level.surfaces[v["id"]]
+        assert len(surf) > 1000 and 0 <= v["roof_seen"] <= 1
+
+
+def test_lower_scanners_see_less_of_the_roofs():
+    roofs = []
+    for height in ((2.15, 2.2), (1.2, 1.25)):
+        g = make_level(LevelConfig(seed=5, families=("van", "suv", "mpv"), scanner_height=height,
+                                   pose_jitter_deg=0.0, negatives=0, **SMALL))
+        roofs.append(np.mean([v["roof_seen"] for v in g.vehicles]))
+    assert roofs[1] < 0.75 * roofs[0]
+
+
+def test_deterministic_per_seed():
+    a = make_level(LevelConfig(seed=9, **SMALL))
+    b = make_level(LevelConfig(seed=9, **SMALL))
+    assert np.array_equal(a.cloud.xyz, b.cloud.xyz) and np.array_equal(a.label, b.label)
+    c = make_level(LevelConfig(seed=10, **SMALL))
+    assert len(c.cloud) != len(a.cloud) or not np.array_equal(c.cloud.xyz, a.cloud.xyz)
+
+
+def test_the_splits_are_frozen_and_disjoint():
+    tune, report = split_scenes("tune"), split_scenes("report")
+    assert {s.family for s in tune} == {s.family for s in report} == set(FAMILIES)
+    assert not {s.config.seed for s in tune} & {s.config.seed for s in report}
+    for key in ("scanner_height", "size_scale", "side_gap", "wall_gap"):
+        t_lo = min(getattr(s.config, key)[0] for s in tune)
+        t_hi = max(getattr(s.config, key)[1] for s in tune)
+        r_lo = min(getattr(s.config, key)[0] for s in report)
+        r_hi = max(getattr(s.config, key)[1] for s in report)
+        assert r_hi <= t_lo or r_lo >= t_hi, key  # report ranges lie outside tune's
+    assert {s.config.layout for s in tune} == {"two_rows"} and {s.config.layout for s in report} == {"four_rows"}
+    assert min(s.config.noise for s in report) > max(s.config.noise for s in tune)
+    # frozen: the same call gives the same scenes
+    assert [s.config for s in split_scenes("report")] == [s.config for s in report]
+    with pytest.raises(ValueError, match="unknown split"):
+        split_scenes("holdout")
+
+
+def test_hole_cuts_and_scores_on_a_known_cloud():
+    """benchmarks/holes.py: each cut takes what it says, and the scores are right at the
+    extremes (a completion that is the uncut scan recalls everything)."""
+    from benchmarks import holes
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-0.5, -0.2, -0.22], [0.5, 0.2, 0.22], (4000, 3))  # Y-up, long x
+    assert holes.axes(pts) == (0, 2)
+    end = holes.cut(pts, "end", rng)
+    assert 0.2 < end.mean() < 0.3 and (np.all(pts[end, 0] > 0.24) or np.all(pts[end, 0] < -0.24))
+    side = holes.cut(pts, "side", rng)
+    assert 0.4 < side.mean() < 0.6 and (np.all(pts[side, 2] > -0.01) or np.all(pts[side, 2] < 0.01))
+    ball = holes.cut(pts, "ball", rng)
+    assert 0 < ball.mean() < 0.2
+    gen = np.zeros(len(pts), bool)
+    gen[end] = True
+    recall, precision = holes.score(pts, end, pts, gen, 0.01)  # the cut put back exactly
+    assert recall == 1.0 and precision == 1.0
+    recall, precision = holes.score(pts, end, pts[~end], np.zeros((~end).sum(), bool), 0.01)
+    assert recall < 0.2 and np.isnan(precision)  # nothing generated near the cut
