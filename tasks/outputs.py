@@ -136,7 +136,9 @@ def _write_vehicle(store: ArtifactStore, out_p: Path, scan: PointCloud, inst: di
                    v: dict | None) -> tuple[dict, RestoredInstance | None]:
     """One instance's files, picture and manifest entry; its restored points when completed."""
     doc = {"id": inst["id"], "status": inst["status"], "reason": inst["reason"],
-           "n_points": inst["stats"]["n_points"], "score": inst["score"], "stats": inst["stats"],
+           "n_points": inst["stats"]["n_points"], "score": inst["score"],
+           # how well the instance fits a vehicle (zvec_core.instances.vehicle_confidence)
+           "confidence": inst.get("confidence"), "stats": inst["stats"],
            "files": {}, "transform": None, "metrics": {}, "cache": None}
     if inst["status"] == "rejected" or v is None:
         return doc, None

@@ -138,7 +138,7 @@ def segment_scan(store_url: str, key: str, pre_key: str, config: dict, filter_co
     found = instances_mod.lift_and_filter(cleaned.xyz, bev, masks, rec.ground, f_cfg)
     seconds = time.perf_counter() - t0
     docs = [{"id": i.id, "status": "accepted" if i.accepted else "rejected", "reason": i.reason,
-             "score": i.score, "stats": i.stats.model_dump()} for i in found]
+             "score": i.score, "confidence": i.confidence, "stats": i.stats.model_dump()} for i in found]
     rows = {f"i{i.id}": cleaned.index[i.indices] for i in found}
     buf = io.BytesIO()
     np.savez(buf, **rows)

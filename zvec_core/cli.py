@@ -322,7 +322,8 @@ def segment(
             files["partial"] = write_instance_partial(out, inst.id, cleaned, inst.indices)
         records.append({"id": inst.id, "status": "accepted" if inst.accepted else "rejected",
                         "reason": inst.reason, "n_points": inst.stats.n_points,
-                        "score": round(inst.score, 4), "stats": inst.stats.model_dump(),
+                        "score": round(inst.score, 4), "confidence": inst.confidence,
+                        "stats": inst.stats.model_dump(),
                         "files": files})
     save_bev(out / "bev.png", bev)
     save_bev_instances(out / "bev_instances.png", bev, instances)

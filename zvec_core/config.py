@@ -127,6 +127,20 @@ class ClassicalSegmenterConfig(_Stage):
     merge_min_fill: float = Field(
         0.4, ge=0, le=1, description="merged pieces must fill this share of their footprint box"
     )
+    merge_free_width: float = Field(
+        2.2, ge=0, description="m; unions up to this wide (one car, mirrors included) merge freely")
+    merge_max_widen: float = Field(
+        0.35, ge=0, description="m; a merge may widen the wider piece by this much at most (two cars "
+        "side by side 0.15 m apart widen it by ≥ 1.7 m)")
+    merge_sliver_width: float = Field(
+        1.3, ge=0, description="m; two pieces both narrower than this (the two sides of a ring whose "
+        "roof was not seen) may merge side by side")
+    pillar_height: float = Field(
+        1.85, ge=0, description="m; a pixel whose points reach this high and whose mean height is "
+        "low (a column from the floor up) may be a pillar's")
+    pillar_max_size: float = Field(
+        1.0, ge=0, description="m; a solid block of such columns no larger than this across is a "
+        "pillar, and its pixels are not a vehicle's (a van's side is a thin line of them)")
 
 
 class Sam3SegmenterConfig(_Stage):
@@ -173,6 +187,14 @@ class FilterConfig(_Stage):
     h_max: float = Field(2.3, gt=0, description="m; highest allowed top height")
     l_min: float = Field(1.5, ge=0, description="m; shortest allowed footprint length (ours; rejects pillars)")
     l_max: float = Field(6.5, gt=0, description="m; longest allowed footprint length")
+    w_min: float = Field(
+        1.3, ge=0, description="m; narrowest allowed footprint (ours): one side of a car, a wall "
+        "stretch, a row of motorcycles are narrower; the narrowest cars are 1.6 m")
+    w_max: float = Field(
+        2.7, gt=0, description="m; widest allowed footprint (ours): a 2.1 m van with its mirrors is "
+        "2.5 m; two cars side by side are ≥ 3.3 m")
+    max_aspect: float = Field(
+        4.0, gt=1, description="longest allowed length / width (ours; a 6 m × 2.1 m van is 2.9)")
     elevated_height: float = Field(0.5, ge=0, description="m; a point is 'elevated' above this height")
     tau_ratio: float = Field(0.3, ge=0, le=1, description="minimum share of elevated points ρ")
     tau_std: float = Field(0.15, ge=0, description="m; minimum vertical standard deviation σ_z")
@@ -183,6 +205,8 @@ class FilterConfig(_Stage):
             raise ValueError(f"h_max {self.h_max} m must exceed h_min {self.h_min} m")
         if self.l_max <= self.l_min:
             raise ValueError(f"l_max {self.l_max} m must exceed l_min {self.l_min} m")
+        if self.w_max <= self.w_min:
+            raise ValueError(f"w_max {self.w_max} m must exceed w_min {self.w_min} m")
         return self
 
 

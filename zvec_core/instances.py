@@ -9,8 +9,13 @@ with H the instance's top height above ground (99.5th percentile, robust to a st
 return), L its footprint length (minimum-area rectangle of its points on the ground), ρ
 the share of its points above ``elevated_height`` and σ_z the standard deviation of its
 heights. We add L ≥ l_min: a pillar cut by the 2 m band is as tall as a van, dense and
-vertical, and only its footprint gives it away. A rejected instance keeps the first
+vertical, and only its footprint gives it away; and w_min ≤ W ≤ w_max with L / W ≤
+max_aspect: one side of a car, a stretch of wall and a row of motorcycles are narrower than
+any car, two cars side by side wider than any van. A rejected instance keeps the first
 criterion it failed as a readable reason, for the manifest.
+
+Every instance also gets a ``confidence`` in [0, 1]: how well its footprint and height fit
+a vehicle (:func:`vehicle_confidence`).
 """
 
 from __future__ import annotations
@@ -46,6 +51,30 @@ class Instance:
     stats: InstanceStats
     accepted: bool
     reason: str | None
+    confidence: float = 0.0
+
+
+def _ramp(x: float, a: float, b: float, c: float, d: float) -> float:
+    """Trapezoid membership: 0 below a, rising to 1 at b, 1 up to c, 0 again at d."""
+    if x <= a or x >= d:
+        return 0.0
+    if x < b:
+        return (x - a) / (b - a)
+    if x > c:
+        return (d - x) / (d - c)
+    return 1.0
+
+
+def vehicle_confidence(stats: InstanceStats, config: FilterConfig) -> float:
+    """How well an instance fits a vehicle, in [0, 1]: the weakest of its length, width and
+    height memberships (full within the sizes of real cars, vans and pickups — 3.4–6.0 m
+    long, 1.6–2.5 m wide with mirrors, 1.3–2 m tall in the band — falling to 0 at the
+    filter's bounds), times its elevated share (a car's points are mostly above 0.5 m)."""
+    c = config
+    size = min(_ramp(stats.length, c.l_min, 3.2, 6.1, c.l_max + 1e-9),
+               _ramp(stats.width, c.w_min, 1.55, 2.5, c.w_max + 1e-9),
+               _ramp(stats.height, c.h_min, 1.3, c.h_max, c.h_max + 1e-9))
+    return round(size * min(1.0, stats.elevated_fraction / 0.6), 4)
 
 
 def footprint(xy: np.ndarray) -> tuple[float, float, tuple[float, float], float]:
@@ -57,6 +86,11 @@ def footprint(xy: np.ndarray) -> tuple[float, float, tuple[float, float], float]
     (cx, cy), (w, h), angle = cv2.minAreaRect((xy - centre).astype(np.float32))
     if w < h:
         w, h, angle = h, w, angle + 90.0
+    if len(xy) >= 500:  # extents without the stray 0.2 % at either end (ghosts, noise)
+        a = np.radians(angle)
+        u = (xy - centre) @ np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        lo, hi = np.percentile(u, [0.2, 99.8], axis=0)
+        w, h = float(hi[0] - lo[0]), float(hi[1] - lo[1])
     return float(w), float(h), (float(cx + centre[0]), float(cy + centre[1])), float(angle % 180.0)
 
 
@@ -90,6 +124,12 @@ def check(stats: InstanceStats, config: FilterConfig) -> str | None:
         return f"length {stats.length:.2f} m > l_max {c.l_max:g} m"
     if stats.length < c.l_min:
         return f"length {stats.length:.2f} m < l_min {c.l_min:g} m"
+    if stats.width < c.w_min:
+        return f"width {stats.width:.2f} m < w_min {c.w_min:g} m (not vehicle-shaped: a side, a wall, a row of small things)"
+    if stats.width > c.w_max:
+        return f"width {stats.width:.2f} m > w_max {c.w_max:g} m (wider than one vehicle)"
+    if stats.length > c.max_aspect * stats.width:
+        return f"length / width {stats.length / max(stats.width, 1e-9):.1f} > {c.max_aspect:g}"
     if stats.elevated_fraction < c.tau_ratio:
         return (f"elevated fraction {stats.elevated_fraction:.2f} < τ_ratio {c.tau_ratio:g} "
                 f"(points above {c.elevated_height:g} m)")
@@ -104,10 +144,90 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     decreasing point count (largest first), accepted and rejected alike."""
     config = config or FilterConfig()
     lifted = [(bev.points_of(m.mask), m.score) for m in masks]
-    lifted.sort(key=lambda t: -len(t[0]))
+    # one instance too wide or too long for a vehicle is tried as two, at the emptiest gap
+    # (two neighbours joined through their mirrors, nose to nose across a wheel stop)
+    from .bev import leveling_rotation
+
+    rot = leveling_rotation(ground.normal)[:2].T
+    split = []
+    for idx, score in lifted:
+        split += [(part, score) for part in _split_wide(xyz[idx] @ rot, idx, config)]
+    split.sort(key=lambda t: -len(t[0]))
     out = []
-    for k, (idx, score) in enumerate(lifted):
+    for k, (idx, score) in enumerate(split):
         stats = instance_stats(xyz[idx], ground, config)
-        reason = check(stats, config)
-        out.append(Instance(k, idx, float(score), stats, reason is None, reason))
+        reason = check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config)
+        out.append(Instance(k, idx, float(score), stats, reason is None, reason,
+                            vehicle_confidence(stats, config)))
     return out
+
+
+def _row_of_small_things(xy: np.ndarray, config: FilterConfig) -> str | None:
+    """A reason if the footprint, cut across its long axis at every empty gap of 15 cm or
+    more, falls into three or more pieces each narrower than ``w_min`` — motorcycles,
+    bicycles or trolleys side by side. (A car that a shadow cut in two is two long pieces.)"""
+    if len(xy) < 3:
+        return None
+    _, _, _, angle = footprint(xy)
+    a = np.radians(angle)
+    u = xy @ np.array([np.cos(a), np.sin(a)])
+    edges = np.arange(u.min(), u.max() + 0.05, 0.05)
+    if len(edges) < 4:
+        return None
+    occupied = np.histogram(u, edges)[0] > max(2, len(u) // 2000)
+    runs, start = [], None  # occupied runs, in bins
+    for i, occ in enumerate(np.r_[occupied, False]):
+        if occ and start is None:
+            start = i
+        elif not occ and start is not None:
+            runs.append((start, i))
+            start = None
+    gaps = [b[0] - a[1] for a, b in zip(runs, runs[1:])]
+    pieces, cur = [], [runs[0][0], runs[0][1]] if runs else None
+    for (s0, s1), g in zip(runs[1:], gaps):
+        if g >= 3:
+            pieces.append(cur)
+            cur = [s0, s1]
+        else:
+            cur[1] = s1
+    if cur is not None:
+        pieces.append(cur)
+    sizes = [(b - a) * 0.05 for a, b in pieces]
+    if len(pieces) >= 3 and max(sizes) < config.w_min:
+        return (f"{len(pieces)} separate things side by side, each under {config.w_min:g} m "
+                "(motorcycles, bicycles, trolleys)")
+    return None
+
+
+def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: int = 2) -> list[np.ndarray]:
+    """``idx`` as it is, or in pieces if its footprint is wider than ``w_max`` or longer than
+    ``l_max`` and a gap crosses it: along each rectangle axis, the emptiest 5 cm slice in
+    the middle 70 % (at most 15 % of the median slice's points) with ≥ ``w_min`` of
+    footprint on either side; each side is tried again (``depth`` levels)."""
+    if depth == 0 or len(xy) < 2 * config.n_min:
+        return [idx]
+    length, width, _, angle = footprint(xy)
+    if width <= config.w_max and length <= config.l_max:
+        return [idx]
+    a = np.radians(angle)
+    best = None
+    for axis in (np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])):
+        u = xy @ axis
+        lo, hi = np.percentile(u, [0.5, 99.5])
+        if hi - lo < 2 * config.w_min:
+            continue
+        edges = np.arange(lo, hi + 0.05, 0.05)
+        counts, _ = np.histogram(u, edges)
+        mid = slice(int(0.15 * len(counts)), max(int(0.85 * len(counts)), int(0.15 * len(counts)) + 1))
+        k = int(np.argmin(counts[mid])) + mid.start
+        cut = edges[k] + 0.025
+        if cut - lo < config.w_min or hi - cut < config.w_min:
+            continue
+        ratio = counts[k] / max(np.median(counts[counts > 0]), 1)
+        if ratio <= 0.15 and (best is None or ratio < best[0]):
+            best = (ratio, u < cut)
+    if best is None:
+        return [idx]
+    left = best[1]
+    return (_split_wide(xy[left], idx[left], config, depth - 1)
+            + _split_wide(xy[~left], idx[~left], config, depth - 1))

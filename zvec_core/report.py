@@ -26,7 +26,7 @@ def write_report(out: Path, manifest: dict) -> Path:
         colour = {"completed": "#1a7f37", "failed": "#cf222e", "rejected": "#888"}[i["status"]]
         rows.append(
             f"<tr><td>{i['id']}</td><td style='color:{colour}'><b>{i['status']}</b></td>"
-            f"<td>{_fmt(i.get('reason'))}</td><td>{i['n_points']:,}</td>"
+            f"<td>{_fmt(i.get('reason'))}</td><td>{_fmt(i.get('confidence'))}</td><td>{i['n_points']:,}</td>"
             f"<td>{_fmt(m.get('n_generated'))}</td><td>{_fmt(st.get('length'))}</td>"
             f"<td>{_fmt(st.get('width'))}</td><td>{_fmt(st.get('height'))}</td>"
             f"<td>{_fmt(m.get('kl_vs_partial'))}</td><td>{_fmt(m.get('chamfer_l1_vs_partial'))}</td>"
@@ -49,7 +49,7 @@ Scene: <a href="{html.escape(manifest['files']['scene'])}">{html.escape(manifest
 {s['cache_hits']} vehicles from cache.</p>
 <h2>Bird's-eye view</h2><p>Pseudo-colour (R = height, B = 1 − height) and the instances found (red: rejected).</p>
 <img src="figures/bev.png" alt="BEV"><img src="figures/bev_instances.png" alt="instances">
-<h2>Vehicles</h2><table><tr><th>id</th><th>status</th><th>reason</th><th>points</th><th>generated</th>
+<h2>Vehicles</h2><table><tr><th>id</th><th>status</th><th>reason</th><th title="how well the instance fits a vehicle's size (0–1)">confidence</th><th>points</th><th>generated</th>
 <th>length m</th><th>width m</th><th>height m</th><th>KL vs partial</th><th>CD-L1 vs partial</th><th>cache</th><th colspan=2>files</th>
 <th>side and top view (green measured, orange generated)</th></tr>
 {''.join(rows)}</table>

@@ -54,6 +54,8 @@ class ClassicalSegmenter:
         height = np.nan_to_num(bev.height, nan=-np.inf)
         elevated = height >= cfg.min_height
         elevated &= ~_long_thin(elevated, res, cfg)  # walls, pipes along walls
+        pillars = _pillars(bev, res, cfg)  # columns from the floor up, beside a car
+        elevated &= ~pillars
         r = int(round(cfg.close_radius / res))
         closed = elevated.astype(np.uint8)
         if r > 0:
@@ -85,7 +87,9 @@ class ClassicalSegmenter:
             for k, p in enumerate(pos):
                 markers[p] = len(peaks) + 1 + k
         pieces = watershed(-dist, markers, mask=fg).astype(np.int32)
-        return _merge(pieces, res, cfg)
+        labels = _merge(pieces, res, cfg)
+        labels[pillars] = 0  # closing and hull filling must not give a pillar back to a car
+        return labels
 
 
 def _roof_holes(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
@@ -159,6 +163,33 @@ def _long_thin(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
     return out
 
 
+def _pillars(bev: BEVImage, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
+    """Pixels of pillars (and other free-standing columns): pixels whose points reach
+    ``pillar_height`` with a mean height 8 % or more below it (points down the column —
+    half of it hidden by a car beside it — not a flat roof), in a group no larger than
+    ``pillar_max_size`` across. From the
+    aisle a pillar shows one or two faces: a short line or an L of such pixels, where a
+    van's side is a line of them as long as the van. Returned grown by one pixel."""
+    if cfg.pillar_max_size <= 0:
+        return np.zeros(bev.shape, bool)
+    top = np.nan_to_num(bev.height, nan=-np.inf)
+    mean = np.nan_to_num(bev.mean_height, nan=np.inf)
+    column = ((top >= cfg.pillar_height) & (mean < 0.92 * top)).astype(np.uint8)
+    column = cv2.morphologyEx(column, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    labels, n = ndi.label(column, structure=np.ones((3, 3)))
+    out = np.zeros(bev.shape, bool)
+    limit = cfg.pillar_max_size / res
+    for lab, box in enumerate(ndi.find_objects(labels), start=1):
+        if box is None:
+            continue
+        sub = labels[box] == lab
+        if sub.sum() >= 4 and max(box[0].stop - box[0].start, box[1].stop - box[1].start) <= limit:
+            out[box] |= sub
+    if out.any():
+        out = cv2.dilate(out.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    return out
+
+
 def _fill_score(mask: np.ndarray) -> float:
     pts = np.argwhere(mask)[:, ::-1].astype(np.float32)
     if len(pts) < 3:
@@ -223,13 +254,27 @@ def _merge(pieces: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.
         neighbours[a].add(b)
         neighbours[b].add(a)
 
+    def width_of(hull: np.ndarray) -> float:
+        if len(hull) < 3:
+            return res
+        (_, _), (w, h), _ = cv2.minAreaRect(hull.astype(np.float32))
+        return (min(w, h) + 1) * res
+
     def fits(a: _Piece, b: _Piece) -> bool:
         pts = np.concatenate([a.hull, b.hull]).astype(np.float32)
         (_, _), (w, h), _ = cv2.minAreaRect(pts)
         length, wide = (max(w, h) + 1) * res, (min(w, h) + 1) * res
         fill = (a.area + b.area) / max((w + 1) * (h + 1), 1.0)
-        return (length <= cfg.merge_max_length and wide <= cfg.merge_max_width
-                and fill >= cfg.merge_min_fill)
+        if not (length <= cfg.merge_max_length and wide <= cfg.merge_max_width
+                and fill >= cfg.merge_min_fill):
+            return False
+        # up to a car's width anything goes; wider, end to end (one vehicle cut across) the
+        # union is as wide as its wider piece, side by side it is wider — allowed only for
+        # two slivers (the sides of a van whose roof was not seen)
+        if wide <= cfg.merge_free_width:
+            return True
+        wa, wb = width_of(a.hull), width_of(b.hull)
+        return wide <= max(wa, wb) + cfg.merge_max_widen or max(wa, wb) < cfg.merge_sliver_width
 
     def gap(a: _Piece, b: _Piece) -> float:
         d, _ = cKDTree(a.hull).query(b.hull, k=1)
