@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from zvec_core.io import read_cloud
@@ -44,6 +45,7 @@ def test_end_to_end_then_all_cached_and_identical(garage, tmp_path):
     s = m1["summary"]
     assert s["completed"] >= 5 and s["failed"] == 0
     assert all(d["cache"] == "miss" for d in m1["instances"] if d["status"] == "completed")
+    assert sum(d["status"] == "completed" for d in m1["instances"]) >= 5
     run1 = tmp_path / "run1"
     _check_run(run1)
     scene = read_cloud(run1 / "scene_completed.laz")
@@ -56,6 +58,7 @@ def test_end_to_end_then_all_cached_and_identical(garage, tmp_path):
 
     m2 = scan_flow(str(scan), str(tmp_path / "run2"), None, store)
     assert all(d["cache"] == "hit" for d in m2["instances"] if d["status"] == "completed")
+    assert sum(d["status"] == "completed" for d in m2["instances"]) >= 5
     assert _files(run1) == _files(tmp_path / "run2")  # byte-identical outputs
 
 
@@ -68,6 +71,7 @@ def test_config_change_recomputes_that_stage_and_after(garage, tmp_path):
     # completer config changes: segmentation stays cached, every completion reruns
     m = scan_flow(str(scan), str(tmp_path / "b"), {"complete": {"prior": {"symmetry": False}}}, store)
     assert all(d["cache"] == "miss" for d in m["instances"] if d["status"] == "completed")
+    assert sum(d["status"] == "completed" for d in m["instances"]) >= 5
     seg_keys = [p.name for p in Path(store).glob("*/*") if (p / "instances.json").is_file()]
     assert len(seg_keys) == 1  # one segmentation artifact for both runs
     # filter config changes: new segmentation artifact, completions for unchanged vehicles hit
@@ -75,6 +79,7 @@ def test_config_change_recomputes_that_stage_and_after(garage, tmp_path):
     seg_keys = [p.name for p in Path(store).glob("*/*") if (p / "instances.json").is_file()]
     assert len(seg_keys) == 2
     assert all(d["cache"] == "hit" for d in m["instances"] if d["status"] == "completed")
+    assert sum(d["status"] == "completed" for d in m["instances"]) >= 5
 
 
 def test_failed_vehicle_fails_alone_and_rerun_redoes_only_it(garage, tmp_path, monkeypatch):
@@ -197,6 +202,7 @@ def test_rerun_in_place_rewrites_only_the_manifest(garage, tmp_path):
     m = scan_flow(str(scan), str(run), None, store)
     assert scene.stat().st_mtime_ns == before  # verified by checksum, not rewritten
     assert all(d["cache"] == "hit" for d in m["instances"] if d["status"] == "completed")
+    assert sum(d["status"] == "completed" for d in m["instances"]) >= 5
     assert json.loads((run / "manifest.json").read_text())["summary"]["cache_hits"] == m["summary"]["completed"]
     partial = next(run.glob("instances/*/partial.ply"))
     partial.write_bytes(b"damaged")
@@ -387,6 +393,7 @@ def test_ui_retry_of_a_failed_child_run_then_the_scan_takes_its_results(garage, 
         m2 = scan_flow(str(scan), str(tmp_path / "run"), config, store)
         assert m2["summary"]["failed"] == 0
         assert all(d["cache"] == "hit" for d in m2["instances"] if d["status"] == "completed")
+        assert sum(d["status"] == "completed" for d in m2["instances"]) >= 5
         with get_client(sync_client=True) as client:  # the rerun started no new child
             children = [r for r in client.read_flow_runs() if r.parameters.get("items")
                         and r.parameters["config"]["prior"]["fit_iterations"] == 19]
@@ -394,3 +401,65 @@ def test_ui_retry_of_a_failed_child_run_then_the_scan_takes_its_results(garage, 
     finally:
         server.terminate()
         server.wait(timeout=30)
+
+
+def test_generated_points_lie_on_their_vehicles_and_stand_on_the_floor(garage, tmp_path):
+    """What counts and cache flags cannot show: the restored completions are in scene
+    coordinates, on the vehicle they complete (its true surface) and not below the floor
+    (a restore step that skipped the inverse transform would leave them in a unit box at
+    the origin)."""
+    from scipy.spatial import cKDTree
+
+    from flows.scan import scan_flow
+
+    g, scan = garage
+    run = tmp_path / "run"
+    m = scan_flow(str(scan), str(run), None, str(tmp_path / "store"))
+    scene = read_cloud(run / "scene_completed.laz")
+    local = scene.world - g.cloud.origin  # the generator's frame
+    done = [d for d in m["instances"] if d["status"] == "completed"]
+    assert len(done) >= 5
+    floor_n = np.asarray(g.planes["ground"]["normal"])
+    ratios = []
+    for d in done:
+        rows = read_cloud(run / d["files"]["partial"]).attributes["point_index"].astype(np.int64)
+        truth_id = np.bincount(g.label[rows][g.label[rows] >= 0]).argmax()
+        gen = local[(scene.attributes["instance_id"] == d["id"]) & (scene.attributes["completed"] == 1)]
+        assert len(gen) > 500
+        tree = cKDTree(g.surfaces[truth_id])  # sparse here (20 samples / m²): judge relative
+        dist, _ = tree.query(gen)
+        measured, _ = tree.query(local[(scene.attributes["instance_id"] == d["id"])
+                                       & (scene.attributes["completed"] == 0)])
+        # on its vehicle (a restore that skipped the inverse transform is metres off) …
+        assert np.median(dist) < 0.5 and np.percentile(dist, 99) < 1.2, (d["id"], np.median(dist))
+        ratios.append(np.median(dist) / np.median(measured))
+        h = gen @ floor_n - g.planes["ground"]["d"]
+        assert h.min() > -0.05 and h.min() < 0.35  # reaches down to the floor, not through it
+    # … and, for the typical vehicle, about as close to its true surface as the scan itself
+    # (the truth here is sparse, 20 samples per m², so distances are judged relative)
+    assert np.median(ratios) < 1.5, ratios
+
+
+def test_the_complete_tasks_own_retries_retry(garage, tmp_path, monkeypatch):
+    """A completion that fails once (a GPU hiccup) succeeds on the task's retry, and the
+    vehicle is completed — the only other failure test turns retries off."""
+    import flows.scan
+    from flows.scan import scan_flow
+    from zvec_core.complete import _prior
+
+    _, scan = garage
+    original = _prior.PriorCompleter.complete
+    calls: dict[int, int] = {}
+
+    def once(self, partial, ground=None):
+        calls[len(partial)] = calls.get(len(partial), 0) + 1
+        if len(calls) == 1 and calls[len(partial)] == 1:
+            raise RuntimeError("transient failure")
+        return original(self, partial, ground)
+
+    monkeypatch.setattr(_prior.PriorCompleter, "complete", once)
+    monkeypatch.setattr(flows.scan, "complete_instance",
+                        flows.scan.complete_instance.with_options(retry_delay_seconds=0))
+    m = scan_flow(str(scan), str(tmp_path / "run"), None, str(tmp_path / "store"))
+    assert m["summary"]["failed"] == 0 and m["summary"]["completed"] >= 5
+    assert sorted(calls.values())[-1] == 2 and list(calls.values()).count(2) == 1

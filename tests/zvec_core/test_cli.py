@@ -100,7 +100,7 @@ def test_bad_input_is_one_line_exit_2(tmp_path, capsys, argv, message):
     assert len(lines) == 1, stderr
     assert message in lines[0]
     assert "Traceback" not in stderr + stdout
-    assert not list(tmp_path.glob("g.*"))  # nothing half-written
+    assert not list(tmp_path.glob("g.*")) and not (tmp_path / "g").exists()  # nothing half-written
 
 
 def test_usage_error_exit_2(capsys):

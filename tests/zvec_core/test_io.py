@@ -230,16 +230,28 @@ def test_foreign_parquet_world_coordinates(tmp_path):
     assert cloud.attributes["intensity"].dtype == np.uint16
 
 
-def test_failed_write_leaves_nothing_and_keeps_old_file(tmp_path, rng, monkeypatch):
-    path = tmp_path / "keep.ply"
+@pytest.mark.parametrize("ext", ["ply", "laz", "parquet", "pcd"])
+def test_failed_write_leaves_nothing_and_keeps_old_file(tmp_path, rng, monkeypatch, ext):
+    """The write fails half-way — the temporary file exists and holds data — and the old
+    file is untouched, the temporary one gone."""
+    import os as _os
+
+    path = tmp_path / f"keep.{ext}"
     write_cloud(path, utm_cloud(rng, n=10))
     before = path.read_bytes()
-    bad = utm_cloud(rng, n=10)
-    bad.attributes["broken"] = np.array(["a"] * 10, dtype=object)  # cannot be written
-    with pytest.raises(Exception):
-        write_cloud(path, bad)
+    seen = []
+
+    def failing_fsync(fd):
+        tmp = [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+        seen.append((len(tmp), tmp[0].stat().st_size if tmp else 0))
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(_os, "fsync", failing_fsync)
+    with pytest.raises(OSError, match="No space left"):
+        write_cloud(path, utm_cloud(rng, n=500))
+    assert seen and seen[0][0] == 1 and seen[0][1] > 0  # it failed after writing the data
     assert path.read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.ply"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
 
 
 # ------------------------------------------------------------------ malformed corpus

@@ -82,9 +82,23 @@ def test_classical_segmenter_on_a_garage(segmented):
     s = instance_scores(accepted, g.label, domain=cleaned.index)
     assert s["recall"] >= 0.9 and s["precision"] >= 0.9, s
     assert s["mean_iou"] > 0.9
-    # the tight pair (0.4 m apart) came out as two instances
-    pairs = {(m[1]) for m in s["matches"]}
-    assert len(pairs) == s["tp"]
+    # the tightest neighbours (tight_gap apart, side by side) came out as two instances,
+    # each matched on its own
+    rows: dict = {}
+    for v in g.vehicles:
+        if v["bay_style"] != "angled":
+            rows.setdefault(v["row"], []).append(v)
+    tight = []
+    for row in rows.values():
+        row.sort(key=lambda v: v["center"][0])
+        for a, b in zip(row, row[1:]):
+            gap = abs(b["center"][0] - a["center"][0]) - (a["width"] + b["width"]) / 2
+            if abs(abs(a["yaw_deg"]) - 90) < 5 and abs(abs(b["yaw_deg"]) - 90) < 5:
+                tight.append((gap, a["id"], b["id"]))
+    gap, a, b = min(tight)
+    assert gap == pytest.approx(g.config.tight_gap, abs=0.02)
+    matched = {truth: pred for pred, truth, _ in s["matches"]}
+    assert a in matched and b in matched and matched[a] != matched[b]
 
 
 def test_filter_rejects_pillars_and_clutter_keeps_vans(segmented):
