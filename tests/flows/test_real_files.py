@@ -54,7 +54,7 @@ def test_zvec_run_over_the_real_file_corpus(corpus, tmp_path):
 
     def one(item):
         path, expect = item
-        out = tmp_path / "runs" / path.stem
+        out = tmp_path / "runs" / path.name.replace(".", "_")  # array_extra.las and .laz: two OUTs
         return path, expect, out, _zvec(["run", str(path), "--out", str(out)], env)
 
     with ThreadPoolExecutor(max_workers=2) as pool:
@@ -82,7 +82,7 @@ def test_zvec_run_over_the_real_file_corpus(corpus, tmp_path):
 
     g = outcomes["garage_crs.laz"]
     assert g["summary"]["completed"] >= 3
-    scene = read_cloud(tmp_path / "runs" / "garage_crs" / g["files"]["scene"])
+    scene = read_cloud(tmp_path / "runs" / "garage_crs_laz" / g["files"]["scene"])
     src = read_cloud(next(p for p, _ in corpus if p.name == "garage_crs.laz"))
     assert scene.meta["crs"]["epsg"] == 32633
     assert scene.meta["las"]["vlrs"] == src.meta["las"]["vlrs"]
@@ -102,11 +102,11 @@ def test_zvec_run_over_the_real_file_corpus(corpus, tmp_path):
     # the vehicles' own files carry the CRS as WKT too (scene coordinates)
     inst = next(i for i in g["instances"] if i["status"] == "completed")
     for rel in (inst["files"]["partial"], inst["files"]["completed"]):
-        assert read_cloud(tmp_path / "runs" / "garage_crs" / rel).meta["crs"]["wkt"] == src.meta["crs"]["wkt"]
+        assert read_cloud(tmp_path / "runs" / "garage_crs_laz" / rel).meta["crs"]["wkt"] == src.meta["crs"]["wkt"]
     # every LAS version / point format came through with its CRS
     for name, m in outcomes.items():
         if name.startswith("v1"):
-            s = read_cloud(tmp_path / "runs" / Path(name).stem / m["files"]["scene"])
+            s = read_cloud(tmp_path / "runs" / name.replace(".", "_") / m["files"]["scene"])
             assert s.meta["crs"]["epsg"] == 32633, name
             assert s.meta["las"]["point_format"] == int(name.split("_pf")[1].split(".")[0])
 

@@ -202,7 +202,7 @@ def test_sam3_end_to_end_with_a_tiny_random_model(segmented, tmp_path, monkeypat
         "model": str(tmp_path / "sam3"), "tile": 256, "overlap": 64, "batch_size": 4,
         "score_threshold": 0.0, "min_area_px": 1}})
     segmenter = get_segmenter(cfg)  # loads through from_pretrained, the real path
-    assert segmenter.device_and_dtype()[0].type == "cpu"
+    assert segmenter.device_and_dtype()[0].type == ("cuda" if torch.cuda.is_available() else "cpu")
     masks = segmenter.segment(bev)
     assert masks, "a random model at threshold 0 still proposes masks"
     n_tiles = len(tile_origins(bev.shape[0], 256, 64)) * len(tile_origins(bev.shape[1], 256, 64))
@@ -228,3 +228,62 @@ def test_bad_segment_configs():
         load_config(SegmentConfig, {"sam3": {"tile": 256, "overlap": 300}})
     with pytest.raises(ConfigError, match="l_max"):
         load_config(FilterConfig, {"l_min": 7.0})
+
+
+def test_sam3_tiles_put_each_mask_back_where_its_tile_was(segmented):
+    """The tiling, offsets and edge padding of the SAM 3 backend, through its real code: a
+    stand-in model answers each tile with the mask of the pure-red pixels of that tile, and
+    two red marks painted into the BEV (one across a tile seam, one in the last, padded tile)
+    must come back where they were painted — swapped rows and columns, or an offset off by
+    the overlap, would put them elsewhere."""
+    import dataclasses
+    import types
+
+    import torch
+
+    from zvec_core.config import Sam3SegmenterConfig
+    from zvec_core.segment._sam3 import Sam3Segmenter
+
+    _, _, _, bev = segmented
+    rgb = bev.rgb.copy()
+    h, w = rgb.shape[:2]
+    marks = [(slice(150, 170), slice(180, 260)), (slice(h - 30, h - 5), slice(w - 50, w - 8))]
+    for rs, cs in marks:
+        rgb[rs, cs] = (255, 0, 0)
+    painted = dataclasses.replace(bev, rgb=rgb)
+
+    class Processor:
+        def __call__(self, images, text, return_tensors):
+            return {"pixel_values": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float()}
+
+        def post_process_instance_segmentation(self, outputs, threshold, mask_threshold, target_sizes):
+            from scipy import ndimage as ndi
+
+            out = []
+            for px in outputs.pixels:  # one mask per red object in the tile, as a model would
+                red = ((px[0] == 255) & (px[1] == 0) & (px[2] == 0)).numpy()
+                lab, n = ndi.label(red)
+                masks = torch.from_numpy(np.stack([lab == k for k in range(1, n + 1)])) if n else \
+                    torch.zeros((0, *red.shape), dtype=torch.bool)
+                out.append({"masks": masks, "scores": torch.full((n,), 0.9)})
+            return out
+
+    class Model:
+        def __call__(self, pixel_values, **_):
+            return types.SimpleNamespace(pixels=pixel_values)
+
+        def to(self, **_):
+            return self
+
+        def eval(self):
+            return self
+
+    # overlap longer than the marks (as the default 160 px is longer than a car at 5 cm): one
+    # tile sees each mark whole, and the pieces its neighbours saw merge into it
+    cfg = Sam3SegmenterConfig(tile=128, overlap=96, batch_size=8, min_area_px=1, device="cpu",
+                              dtype="float32")
+    masks = Sam3Segmenter(cfg, model=Model(), processor=Processor()).segment(painted)
+    assert len(masks) == 2  # the mark across a seam came back as one mask
+    found = sorted((np.argwhere(m.mask).min(0).tolist(), np.argwhere(m.mask).max(0).tolist()) for m in masks)
+    expected = sorted(([rs.start, cs.start], [rs.stop - 1, cs.stop - 1]) for rs, cs in marks)
+    assert found == expected

@@ -88,7 +88,17 @@ def _union(a: _TileMask, b: _TileMask) -> _TileMask:
 
 def merge_masks(masks: list[_TileMask], iou: float, containment: float = 0.8) -> list[_TileMask]:
     """Greedy merge, highest score first: a mask joins the first kept mask it overlaps by
-    IoU ≥ ``iou`` or by intersection ≥ ``containment`` × the smaller area."""
+    IoU ≥ ``iou`` or by intersection ≥ ``containment`` × the smaller area; repeated until
+    nothing merges (two pieces of one object seen by different tiles need not overlap each
+    other, only the whole that a third tile saw)."""
+    while True:
+        merged = _merge_pass(masks, iou, containment)
+        if len(merged) == len(masks):
+            return merged
+        masks = merged
+
+
+def _merge_pass(masks: list[_TileMask], iou: float, containment: float) -> list[_TileMask]:
     kept: list[_TileMask] = []
     for m in sorted(masks, key=lambda t: -t.score):
         for i, k in enumerate(kept):
