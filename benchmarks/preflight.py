@@ -33,8 +33,11 @@ def main() -> None:
         (d / "file").write_text("x")
         (d / "bad.yaml").write_text("segment:\n  colour: red\n")
         (d / "ok.yaml").write_text("segment:\n  backend: classical\n")
+        # S3 at a closed loopback port with dummy credentials: nothing leaves this machine
         env = {**os.environ, "HF_HUB_CACHE": str(d / "hf"), "ZVEC_STORE": str(d / "store"),
-               "HF_HUB_OFFLINE": "1"}
+               "HF_HUB_OFFLINE": "1", "FSSPEC_S3_ENDPOINT_URL": "http://127.0.0.1:9",
+               "AWS_ACCESS_KEY_ID": "x", "AWS_SECRET_ACCESS_KEY": "x",
+               "AWS_EC2_METADATA_DISABLED": "true", "AWS_DEFAULT_REGION": "us-east-1"}
         cases = [
             ("sam3, weights absent", ["run", scan, "--out", d / "o", "--segmenter", "sam3"]),
             ("OUT is a file", ["run", scan, "--out", d / "file"]),

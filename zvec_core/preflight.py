@@ -34,8 +34,9 @@ from .errors import ConfigError, FileAccessError, InputError, ModelUnavailableEr
 #: peak resident bytes per input point of a whole run (README "Pipeline speed": 10 M points
 #: in 2.83 GB), with a margin
 BYTES_PER_POINT = 300
-#: how long a remote store may take to answer the probe
-STORE_TIMEOUT_S = 5.0
+#: how long a remote store may take to answer the probe (with the imports, a refusal stays
+#: under the 5 s the preflight is allowed)
+STORE_TIMEOUT_S = 3.5
 #: fsspec protocol → the extra that installs its driver (pyproject.toml)
 STORE_EXTRAS = {"s3": "s3", "s3a": "s3", "gs": "gcs", "gcs": "gcs", "az": "azure",
                 "abfs": "azure", "abfss": "azure"}

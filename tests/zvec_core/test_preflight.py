@@ -68,7 +68,15 @@ def test_out_is_an_existing_file(place, capsys):
     assert line == f"zvec: error: {place / 'taken'}: is a file, not a folder: choose another --out"
 
 
-def test_store_driver_not_installed(place, capsys):
+def test_store_driver_not_installed(place, capsys, monkeypatch):
+    # no traffic leaves this machine: S3 is pointed at a closed loopback port, credentials
+    # are dummies and the EC2 metadata lookup (a link-local address) is off
+    import fsspec.config
+
+    monkeypatch.setitem(fsspec.config.conf, "s3", {"endpoint_url": "http://127.0.0.1:9"})
+    for k, v in (("AWS_ACCESS_KEY_ID", "x"), ("AWS_SECRET_ACCESS_KEY", "x"),
+                 ("AWS_EC2_METADATA_DISABLED", "true"), ("AWS_DEFAULT_REGION", "us-east-1")):
+        monkeypatch.setenv(k, v)
     line = _refused(["run", place / "scan.las", "--out", place / "run", "--store", "gcs://bucket/zvec"],
                     capsys, place)
     assert "gcs://bucket/zvec: the store's gcs:// driver is not installed (pip install 'zvec[gcs]')" in line
