@@ -189,6 +189,12 @@ def test_zvec_run_command(garage, tmp_path, capsys):
     assert info.value.code in (0, None)
     assert "vehicles completed" in out and "report.html" in out
     assert (tmp_path / "run" / "report.html").is_file()
+    # zvec eval on the run directory scores it against the generator's truth
+    with pytest.raises(SystemExit) as info:
+        main(["eval", str(tmp_path / "run"), "--truth", str(scan), "--json"])
+    assert info.value.code in (0, None)
+    scores = json.loads(capsys.readouterr().out)
+    assert scores["n_truth"] == 6 and scores["recall"] >= 0.8 and scores["precision"] >= 0.8
 
 
 def test_rerun_in_place_rewrites_only_the_manifest(garage, tmp_path):
