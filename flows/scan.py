@@ -75,6 +75,16 @@ def stage(name: str, scan: str | None = None):
         raise StageError(name, exc) from exc
 
 
+def _task_error(fut) -> str:
+    """The error of a task future that did not complete: the vehicle's own exception, for
+    the manifest, else its state's message."""
+    try:
+        fut.result()
+    except Exception as exc:
+        return f"{type(exc).__name__}: {exc}"
+    return fut.state.message or fut.state.name
+
+
 def _run(task_fn, store: ArtifactStore, key: str, *args):
     """Run a cached stage task; returns (key, "hit" | "miss")."""
     state = fresh(task_fn, store, key)(store.url, key, *args, return_state=True)
@@ -103,11 +113,7 @@ def complete_vehicles_flow(store: str, items: list[dict], config: dict):
     for iid, fut in futures.items():
         fut.wait()
         if not fut.state.is_completed():
-            try:
-                fut.result()
-                failed[iid] = fut.state.message or fut.state.name
-            except Exception as exc:
-                failed[iid] = f"{type(exc).__name__}: {exc}"
+            failed[iid] = _task_error(fut)
     if failed:
         from prefect.states import Failed
 
@@ -214,12 +220,7 @@ def _complete(st: ArtifactStore, canon: dict[int, str], conf: dict, cfg: RunConf
         if state.is_completed():
             done(item, state.name == "Cached")
         else:
-            try:
-                fut.result()
-                err = state.message or state.name
-            except Exception as exc:  # the vehicle's own error, for the manifest
-                err = f"{type(exc).__name__}: {exc}"
-            done(item, False, err)
+            done(item, False, _task_error(fut))
         n_done += 1
         update_progress_artifact(progress, 100.0 * n_done / max(len(items), 1))
     return vehicles, failed

@@ -567,20 +567,25 @@ def run(
     from .preflight import preflight
 
     # everything that can be known before the first stage, in seconds, before any server
-    cfg, _ = preflight(scan, out, config, store or _default_store(),
-                       overrides=_overrides(segmenter, completer))
-    conf = cfg.model_dump()
+    store = store or _default_store()
+    cfg, _ = preflight(scan, out, config, store, overrides=_overrides(segmenter, completer))
+    _scan_flow(scan, out, cfg.model_dump(), store, "run", f"running the scan flow on {scan}")
+
+
+def _scan_flow(scan: Path, out: Path, conf: dict, store: str, command: str, words: str,
+               redo: list[int] | None = None) -> None:
+    """The scan flow in this process with a status line; Prefect's console logging goes to
+    the log file. Exit 1 (the failed vehicles listed) if some vehicles failed."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     from flows.scan import VehiclesFailed, scan_flow
 
     from .logfile import quiet_console
 
-    quiet_console()  # Prefect's console logging → the log file; progress on the status line
+    quiet_console(command)
     t0 = time.perf_counter()
     try:
-        with console.status(f"[bold]running the scan flow on {scan}…", spinner="dots") as status, \
-                _stage_progress(status, scan):
-            manifest = scan_flow(str(scan), str(out), conf, store or _default_store())
+        with console.status(f"[bold]{words}…", spinner="dots") as status, _stage_progress(status, scan):
+            manifest = scan_flow(str(scan), str(out), conf, store, redo)
     except VehiclesFailed as exc:
         _print_run(exc.manifest, out, time.perf_counter() - t0)
         err_console.print(f"zvec: {exc}", markup=False)
@@ -656,23 +661,8 @@ def retry(
     from .preflight import preflight
 
     cfg, _ = preflight(scan, rundir, doc.get("config") or {}, store)
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    from flows.scan import VehiclesFailed, scan_flow
-
-    from .logfile import quiet_console
-
-    quiet_console()
-    t0 = time.perf_counter()
     console.print(f"retrying vehicle{'s' if len(redo) > 1 else ''} {', '.join(map(str, redo))} of {rundir}")
-    try:
-        with console.status(f"[bold]retrying on {scan}…", spinner="dots") as status, \
-                _stage_progress(status, scan):
-            manifest = scan_flow(str(scan), str(rundir), cfg.model_dump(), store, redo)
-    except VehiclesFailed as exc:
-        _print_run(exc.manifest, rundir, time.perf_counter() - t0)
-        err_console.print(f"zvec: {exc}", markup=False)
-        raise typer.Exit(1)
-    _print_run(manifest, rundir, time.perf_counter() - t0)
+    _scan_flow(scan, rundir, cfg.model_dump(), store, "retry", f"retrying on {scan}", redo)
 
 
 def _print_run(manifest: dict, out: Path, seconds: float) -> None:

@@ -54,14 +54,14 @@ def open_log(command: str) -> Path:
     return path
 
 
-def quiet_console() -> None:
+def quiet_console(command: str = "run") -> None:
     """Move every logging handler that writes to the terminal onto the log file.
 
     Prefect configures its console handlers (``PrefectConsoleHandler``, a StreamHandler on
     stderr) when it is imported; call this after importing it. Its API handler, which sends
     flow-run logs to the server (and so to the UI), stays.
     """
-    open_log("run")
+    open_log(command)
     root = logging.getLogger()
     loggers = [root] + [lg for lg in logging.Logger.manager.loggerDict.values()
                         if isinstance(lg, logging.Logger)]

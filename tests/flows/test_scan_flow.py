@@ -136,12 +136,32 @@ def test_damaged_cache_is_recomputed(garage, tmp_path):
     assert m2["summary"]["completed"] == m1["summary"]["completed"]
 
 
+def _serve_complete_vehicles(env: dict, limit: int) -> subprocess.Popen:
+    """The complete-vehicles deployment served on CPU by ``flow.serve`` in a subprocess
+    against the test server; returns once the server knows the deployment."""
+    import time
+
+    from prefect.client.orchestration import get_client
+
+    server = subprocess.Popen(
+        [sys.executable, "-c", "from flows.scan import complete_vehicles_flow as f; "
+         f"f.serve(name='zvec-complete-vehicles', limit={limit})"],
+        env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    with get_client(sync_client=True) as client:
+        for _ in range(120):
+            try:
+                client.read_deployment_by_name("complete-vehicles/zvec-complete-vehicles")
+                break
+            except Exception:
+                time.sleep(0.5)
+    return server
+
+
 def test_gpu_pool_fanout_through_a_served_deployment(garage, tmp_path):
     """``fanout = "gpu-pool"``: ``gpu_batches`` complete-vehicles deployment runs, each a
     batch of vehicles in one process, served here on CPU by ``flow.serve`` in a subprocess
     against the test server."""
     import os
-    import time
 
     from prefect.client.orchestration import get_client
     from prefect.settings import PREFECT_API_URL
@@ -151,18 +171,8 @@ def test_gpu_pool_fanout_through_a_served_deployment(garage, tmp_path):
     _, scan = garage
     env = {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value(),
            "PREFECT_RUNNER_POLL_FREQUENCY": "1", "PYTHONPATH": str(ROOT)}
-    server = subprocess.Popen(
-        [sys.executable, "-c", "from flows.scan import complete_vehicles_flow as f; "
-         "f.serve(name='zvec-complete-vehicles', limit=2)"],
-        env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server = _serve_complete_vehicles(env, limit=2)
     try:
-        with get_client(sync_client=True) as client:
-            for _ in range(120):
-                try:
-                    client.read_deployment_by_name("complete-vehicles/zvec-complete-vehicles")
-                    break
-                except Exception:
-                    time.sleep(0.5)
         store = str(tmp_path / "store")
         m = scan_flow(str(scan), str(tmp_path / "run"), {"fanout": "gpu-pool", "gpu_batches": 2}, store)
         assert m["summary"]["completed"] >= 5 and m["summary"]["failed"] == 0
@@ -361,18 +371,8 @@ def test_ui_retry_of_a_failed_child_run_then_the_scan_takes_its_results(garage, 
     env = {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value(),
            "PREFECT_RUNNER_POLL_FREQUENCY": "1", "PYTHONPATH": f"{site}{os.pathsep}{ROOT}",
            "ZVEC_TEST_HEALED": str(healed)}
-    server = subprocess.Popen(
-        [sys.executable, "-c", "from flows.scan import complete_vehicles_flow as f; "
-         "f.serve(name='zvec-complete-vehicles', limit=1)"],
-        env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server = _serve_complete_vehicles(env, limit=1)
     try:
-        with get_client(sync_client=True) as client:
-            for _ in range(120):
-                try:
-                    client.read_deployment_by_name("complete-vehicles/zvec-complete-vehicles")
-                    break
-                except Exception:
-                    time.sleep(0.5)
         store = str(tmp_path / "store")
         config = {"fanout": "gpu-pool", "complete": {"prior": {"fit_iterations": 19}}}
         with pytest.raises(VehiclesFailed) as info:

@@ -49,6 +49,20 @@ def laz_backend() -> tuple[laspy.LazBackend, ...]:
     )
 
 
+def claimed_points(path: Path, header: laspy.LasHeader) -> int:
+    """The header's point count; :class:`CorruptFileError` if an uncompressed file is too
+    short to hold that many (checked before anything is allocated)."""
+    claimed = int(header.point_count)
+    if not header.are_points_compressed:
+        available = (path.stat().st_size - header.offset_to_point_data) // max(
+            header.point_format.size, 1)
+        if available < claimed:
+            raise CorruptFileError(
+                f"header claims {claimed} points but the file holds only {max(available, 0)} "
+                "(truncated?)", path)
+    return claimed
+
+
 def read_las(path: Path) -> PointCloud:
     head = read_head(path, 375)
     if head[:4] != LAS_MAGIC:
@@ -59,18 +73,8 @@ def read_las(path: Path) -> PointCloud:
     try:
         with laspy.open(path, laz_backend=laz_backend() or None) as reader:
             header = reader.header
-            claimed = int(header.point_count)
+            claimed = claimed_points(path, header)
             compressed = compressed or header.are_points_compressed
-            if not compressed:
-                available = (path.stat().st_size - header.offset_to_point_data) // max(
-                    header.point_format.size, 1
-                )
-                if available < claimed:
-                    raise CorruptFileError(
-                        f"header claims {claimed} points but the file holds only "
-                        f"{max(available, 0)} (truncated?)",
-                        path,
-                    )
             points = reader.read_points(claimed)
     except InputError:
         raise

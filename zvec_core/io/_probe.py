@@ -25,7 +25,7 @@ class Probe:
 def probe_las(path: Path) -> Probe:
     import laspy
 
-    from ._las import LAS_MAGIC, laz_backend, read_head
+    from ._las import LAS_MAGIC, claimed_points, laz_backend, read_head
 
     head = read_head(path, 4)
     if head != LAS_MAGIC:
@@ -36,16 +36,8 @@ def probe_las(path: Path) -> Probe:
             header = reader.header
     except Exception as exc:
         raise CorruptFileError(f"cannot read the LAS header ({str(exc)[:160]})", path) from None
-    claimed = int(header.point_count)
-    compressed = header.are_points_compressed
-    if not compressed:
-        available = (path.stat().st_size - header.offset_to_point_data) // max(
-            header.point_format.size, 1)
-        if available < claimed:
-            raise CorruptFileError(
-                f"header claims {claimed} points but the file holds only {max(available, 0)} "
-                "(truncated?)", path)
-    kind = "laz" if compressed else "las"
+    claimed = claimed_points(path, header)
+    kind = "laz" if header.are_points_compressed else "las"
     return Probe(kind, claimed, f"LAS {header.version}, point format {header.point_format.id}")
 
 
