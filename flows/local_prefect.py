@@ -44,6 +44,7 @@ class LocalPrefect:
                     "PREFECT_API_URL": f"http://127.0.0.1:{self.port}/api",
                     "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
                     "PREFECT_WORKER_QUERY_SECONDS": "1",
+                    "PREFECT_RUNNER_POLL_FREQUENCY": "1",  # Cancel reaches a run in ~1 s, not ~10
                     "PREFECT_LOCAL_STORAGE_PATH": str(self.folder / "prefect-results"),
                     "PATH": f"{BIN}{os.pathsep}{base.get('PATH', '')}"}
         self.startup_timeout = startup_timeout

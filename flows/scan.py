@@ -28,6 +28,7 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 from prefect.futures import as_completed
+from prefect.exceptions import TerminationSignal
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from tasks.outputs import write_outputs
@@ -40,6 +41,7 @@ from tasks.stages import (
     segment_scan,
     stage_key,
 )
+from zvec_core import interrupt
 from zvec_core.config import RunConfig, worker_threads
 from zvec_core.errors import StageError, ZvecError
 from zvec_core.io import file_sha256, format_of
@@ -65,6 +67,7 @@ def stage(name: str, scan: str | None = None):
     turn an unexpected exception in it into :class:`StageError` naming it; bad input
     (:class:`ZvecError`) passes through, with the scan's path when it names no file."""
     get_run_logger().info("stage %s", name)
+    interrupt.set_stage(name)
     try:
         yield
     except ZvecError as exc:
@@ -149,7 +152,46 @@ def complete_via_deployment(deployment: str, store: str, items: list[dict], conf
 WORKERS = worker_threads()
 
 
-@flow(name="scan", log_prints=True, task_runner=ThreadPoolTaskRunner(max_workers=WORKERS))
+def _cancel_children(client, run_id, message: str) -> list:
+    """Ask every unfinished child run of flow run ``run_id`` (the complete-vehicles runs on
+    the gpu pool) to cancel; their worker then stops them. Returns those asked."""
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterParentFlowRunId
+    from prefect.states import Cancelling
+
+    children = client.read_flow_runs(flow_run_filter=FlowRunFilter(
+        parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[run_id])))
+    asked = [c for c in children if not c.state or not c.state.is_final()]
+    for child in asked:
+        client.set_flow_run_state(child.id, Cancelling(message=message), force=True)
+    return asked
+
+
+def _cancel_own_children(message: str) -> None:
+    from prefect.client.orchestration import get_client
+    from prefect.context import FlowRunContext
+
+    ctx = FlowRunContext.get()
+    if ctx is not None and ctx.flow_run is not None:
+        with get_client(sync_client=True) as client:
+            _cancel_children(client, ctx.flow_run.id, message)
+
+
+def _on_cancellation(flow, flow_run, state) -> None:
+    """Cancel in the UI / ``prefect flow-run cancel`` of a scan run: the Prefect server does
+    not cancel runs started by ``run_deployment``, so the scan cancels its own children, and
+    their vehicle tasks stop with their process (DESIGN.md: finished vehicles are in the
+    store, the next run continues from there)."""
+    from prefect.client.orchestration import get_client
+
+    with get_client(sync_client=True) as client:
+        asked = _cancel_children(client, flow_run.id, f"parent scan run {flow_run.name} cancelled")
+    if asked:
+        get_run_logger().info("cancelled %d complete-vehicles run(s): %s", len(asked),
+                              ", ".join(c.name for c in asked))
+
+
+@flow(name="scan", log_prints=True, task_runner=ThreadPoolTaskRunner(max_workers=WORKERS),
+      on_cancellation=[_on_cancellation])
 def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None = None,
               redo: list[int] | None = None) -> dict:
     """Complete every parked vehicle of one scan; writes the run directory ``out``.
@@ -157,11 +199,43 @@ def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None
     First the preflight check (a deployment run on a worker fails here in seconds, with the
     problem in one line: a missing file, an unwritable OUT, a store or weights that are not
     there), then the run, holding OUT's lock so that two runs never write one folder."""
+    interrupt.rearm()  # zvec run's Ctrl-C/SIGTERM handling over Prefect's (nothing on a worker)
     store = store or default_store()
     with stage("preflight", scan):
         cfg, _ = preflight(scan, out, config or {}, store)
-    with run_lock(out):
-        return _scan(scan, out, cfg, store, redo)
+    with run_lock(out), interrupt.on_interrupt(_canceller()):
+        try:
+            return _scan(scan, out, cfg, store, redo)
+        except TerminationSignal:
+            # a worker's SIGTERM: Cancel in the UI / `prefect flow-run cancel`. Prefect's task
+            # runner then waits for the running tasks, and a complete-on-gpu-pool task waits
+            # for its child run: so the children are cancelled now (the Prefect server does
+            # not cancel runs started by run_deployment); the on_cancellation hook repeats it
+            # for a run killed before it got here.
+            with contextlib.suppress(Exception):
+                _cancel_own_children("parent scan run cancelled")
+            raise
+
+
+def _canceller():
+    """What ends this flow run Cancelled on the server when ``zvec run`` is interrupted, not
+    Running forever. The run's context is read here: the clean-up runs in another thread,
+    which does not see it."""
+    from prefect.client.orchestration import get_client
+    from prefect.context import FlowRunContext
+    from prefect.states import Cancelled
+
+    ctx = FlowRunContext.get()
+    if ctx is None or ctx.flow_run is None:
+        return lambda: None
+    run_id, client = ctx.flow_run.id, get_client(sync_client=True)
+
+    def cancel() -> None:
+        with client:
+            client.set_flow_run_state(run_id, Cancelled(message="interrupted (Ctrl-C or SIGTERM)"),
+                                      force=True)
+            _cancel_children(client, run_id, "parent scan run interrupted")
+    return cancel
 
 
 def _complete(st: ArtifactStore, canon: dict[int, str], conf: dict, cfg: RunConfig,

@@ -13,7 +13,7 @@ from prefect import task
 from zvec_core.cloud import PointCloud
 from zvec_core.config import worker_threads
 from zvec_core.figures import save_vehicle
-from zvec_core.io import write_cloud
+from zvec_core.io import atomic_write, write_cloud
 from zvec_core.metrics import chamfer, kl_occupancy, no_reference_metrics, uniform_resample
 from zvec_core.preprocess import PreprocessRecord
 from zvec_core.recompose import RestoredInstance, recompose
@@ -54,8 +54,10 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
         write_json(out_p / "manifest.json", reused)
         write_report(out_p, reused)
         return reused
-    fetched = _from_store(store, out_p, outputs_key, vehicles, input_doc)
+    earlier = _begin_writing(out_p)
+    fetched = _from_store(store, out_p, outputs_key, vehicles, input_doc, earlier)
     if fetched is not None:  # this very run was written before, into another OUT
+        (out_p / INCOMPLETE).unlink()
         return fetched
     scan = store.get_cloud(scan_key)
     record = PreprocessRecord.model_validate_json(store.get_bytes(pre_key, "record.json"))
@@ -104,22 +106,40 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
     # copies it instead of rebuilding the scene, LAZ, pictures and metrics
     store.put_files(outputs_key, {**{rel: out_p / rel for rel in files},
                                   "manifest.json": out_p / "manifest.json"})
+    (out_p / INCOMPLETE).unlink()
     return manifest
 
 
+def _begin_writing(out: Path) -> list[str]:
+    """Mark ``out`` as being written until the run directory is whole: the manifest (what
+    other programs read) and the stamp go first, and ``INCOMPLETE`` says what happened if
+    this run is stopped half-way (the next run replaces it all). Temporary files that a
+    killed run left are removed (this run holds OUT's lock: nobody else writes here).
+    Returns the files the earlier run's stamp lists."""
+    for p in list(out.rglob(".*.tmp")) + list(out.rglob(".*.tmp-*")):
+        p.unlink(missing_ok=True)
+    try:
+        earlier = list(json.loads((out / _STAMP).read_text()).get("files", {}))
+    except (OSError, json.JSONDecodeError, AttributeError):
+        earlier = []
+    with atomic_write(out / INCOMPLETE) as f:
+        f.write(b"A zvec run was stopped while writing this run directory: its files are not "
+                b"one complete run.\nRerun the same command to replace them (finished stages "
+                b"and vehicles come from the store).\n")
+    for name in ("manifest.json", _STAMP):
+        (out / name).unlink(missing_ok=True)
+    return earlier
+
+
 def _from_store(store: ArtifactStore, out: Path, key: str, vehicles: list[dict],
-                input_doc: dict) -> dict | None:
+                input_doc: dict, earlier: list[str]) -> dict | None:
     """The run directory of ``key`` copied from the store into ``out`` (whatever an
     earlier run left there is replaced), with this run's input and cache fields; None if
     the store does not hold it intact."""
     if not store.verify(key):
         return None
-    try:  # an earlier, different run's files go first (the preflight let only ours in)
-        old = json.loads((out / _STAMP).read_text())
-        for rel in old.get("files", {}):
-            (out / rel).unlink(missing_ok=True)
-    except (OSError, json.JSONDecodeError):
-        pass
+    for rel in earlier:  # an earlier, different run's files go first (the preflight let only ours in)
+        (out / rel).unlink(missing_ok=True)
     rec = store.record(key)
     store.get_files(key, out)
     manifest = json.loads((out / "manifest.json").read_text())
@@ -180,7 +200,8 @@ def _write_vehicle(store: ArtifactStore, out_p: Path, scan: PointCloud, inst: di
 
 
 _STAMP = ".zvec-outputs.json"
-_VOLATILE = {"manifest.json", "report.html", _STAMP}
+INCOMPLETE = "INCOMPLETE"
+_VOLATILE = {"manifest.json", "report.html", _STAMP, INCOMPLETE}
 _OUTPUTS_VERSION = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
 
 

@@ -564,12 +564,14 @@ def run(
     stage is cached by content hash in the store: a rerun skips what is done, and after a
     failure redoes only the failed vehicles. Exit code 1 if some vehicles failed (listed).
     """
+    from .interrupt import armed
     from .preflight import preflight
 
-    # everything that can be known before the first stage, in seconds, before any server
-    store = store or _default_store()
-    cfg, _ = preflight(scan, out, config, store, overrides=_overrides(segmenter, completer))
-    _scan_flow(scan, out, cfg.model_dump(), store, "run", f"running the scan flow on {scan}")
+    with armed("preflight"):  # Ctrl-C / SIGTERM: one line, children stopped, exit 130 / 143
+        # everything that can be known before the first stage, in seconds, before any server
+        store = store or _default_store()
+        cfg, _ = preflight(scan, out, config, store, overrides=_overrides(segmenter, completer))
+        _scan_flow(scan, out, cfg.model_dump(), store, "run", f"running the scan flow on {scan}")
 
 
 def _scan_flow(scan: Path, out: Path, conf: dict, store: str, command: str, words: str,
@@ -581,10 +583,14 @@ def _scan_flow(scan: Path, out: Path, conf: dict, store: str, command: str, word
 
     from .logfile import quiet_console
 
+    from . import interrupt
+
     quiet_console(command)
+    interrupt.set_stage("startup")  # of the Prefect flow run (and a temporary server)
     t0 = time.perf_counter()
     try:
         with console.status(f"[bold]{words}…", spinner="dots") as status, _stage_progress(status, scan):
+            interrupt.set_status(status)
             manifest = scan_flow(str(scan), str(out), conf, store, redo)
     except VehiclesFailed as exc:
         _print_run(exc.manifest, out, time.perf_counter() - t0)
@@ -660,9 +666,12 @@ def retry(
     store = store or doc.get("store") or _default_store()
     from .preflight import preflight
 
-    cfg, _ = preflight(scan, rundir, doc.get("config") or {}, store)
-    console.print(f"retrying vehicle{'s' if len(redo) > 1 else ''} {', '.join(map(str, redo))} of {rundir}")
-    _scan_flow(scan, rundir, cfg.model_dump(), store, "retry", f"retrying on {scan}", redo)
+    from .interrupt import armed
+
+    with armed("preflight"):
+        cfg, _ = preflight(scan, rundir, doc.get("config") or {}, store)
+        console.print(f"retrying vehicle{'s' if len(redo) > 1 else ''} {', '.join(map(str, redo))} of {rundir}")
+        _scan_flow(scan, rundir, cfg.model_dump(), store, "retry", f"retrying on {scan}", redo)
 
 
 def _print_run(manifest: dict, out: Path, seconds: float) -> None:

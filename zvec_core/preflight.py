@@ -164,7 +164,8 @@ def check_memory(points: int) -> Check:
 
 # ------------------------------------------------------------------------------- out dir
 
-_OURS = ("manifest.json", ".zvec-outputs.json")
+# a run directory, or one that a stopped run was writing (tasks/outputs.py marks it)
+_OURS = ("manifest.json", ".zvec-outputs.json", "INCOMPLETE")
 
 
 def check_out(out: Path) -> Check:
@@ -180,7 +181,8 @@ def check_out(out: Path) -> Check:
                 f"holds {len(entries)} other files and no ZVeC run: choose an empty or new folder",
                 out)
         _probe_writable(out, out)
-        state = "an earlier run's folder (replaced)" if entries else "empty folder"
+        state = ("a stopped run's folder (replaced)" if "INCOMPLETE" in entries else
+                 "an earlier run's folder (replaced)" if entries else "empty folder")
     else:
         parent = _existing_parent(out)
         if not parent.is_dir():

@@ -14,6 +14,7 @@ import os
 from pathlib import Path
 from typing import Iterator
 
+from . import interrupt
 from .errors import FileAccessError
 
 
@@ -57,7 +58,8 @@ def run_lock(out: str | os.PathLike) -> Iterator[Path]:
         os.ftruncate(fd, 0)
         os.write(fd, str(os.getpid()).encode())
         try:
-            yield path
+            with interrupt.on_interrupt(lambda: os.unlink(path)):
+                yield path
         finally:
             with contextlib.suppress(OSError):
                 os.unlink(path)

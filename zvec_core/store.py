@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import interrupt
 from .cloud import PointCloud
 
 RECORD = "_artifact.json"
@@ -85,8 +86,9 @@ class ArtifactStore:
             name = f"f{i:05d}"
             sums[name], names[name] = _file_sha256(local), rel
             tmp = f"{d}/{name}.tmp-{uuid.uuid4().hex[:8]}"
-            self.fs.put_file(str(local), tmp)
-            self.fs.mv(tmp, f"{d}/{name}")
+            with interrupt.temporary(tmp, self.fs):
+                self.fs.put_file(str(local), tmp)
+                self.fs.mv(tmp, f"{d}/{name}")
         record = {"key": key, "files": sums, "names": names, "meta": meta or {}}
         self._atomic(f"{d}/{RECORD}", json.dumps(record, indent=1, default=str).encode())
         return key
@@ -101,8 +103,9 @@ class ArtifactStore:
             target.parent.mkdir(parents=True, exist_ok=True)
             tmp = target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex[:8]}")
             try:
-                self.fs.get_file(self.path(key, name), str(tmp))
-                os.replace(tmp, target)
+                with interrupt.temporary(tmp):
+                    self.fs.get_file(self.path(key, name), str(tmp))
+                    os.replace(tmp, target)
             finally:
                 if tmp.exists():
                     tmp.unlink()
@@ -111,9 +114,10 @@ class ArtifactStore:
 
     def _atomic(self, path: str, data: bytes) -> None:
         tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
-        with self.fs.open(tmp, "wb") as f:
-            f.write(data)
-        self.fs.mv(tmp, path)
+        with interrupt.temporary(tmp, self.fs):
+            with self.fs.open(tmp, "wb") as f:
+                f.write(data)
+            self.fs.mv(tmp, path)
 
     def put_cloud(self, key: str, cloud: PointCloud, *, extra: dict[str, bytes] | None = None,
                   meta: dict | None = None) -> str:

@@ -10,6 +10,7 @@ from typing import IO, Iterator
 
 import numpy as np
 
+from .. import interrupt
 from ..cloud import PointCloud
 from ..errors import (
     EmptyCloudError,
@@ -73,12 +74,12 @@ def atomic_write(path: Path) -> Iterator[IO[bytes]]:
     except PermissionError:
         raise FileAccessError("permission denied: cannot write here", path) from None
     try:
-        with os.fdopen(fd, "wb") as f:
+        with interrupt.temporary(tmp), os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
