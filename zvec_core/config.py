@@ -112,6 +112,9 @@ class ClassicalSegmenterConfig(_Stage):
     close_radius: float = Field(
         0.15, ge=0, description="m; closing radius: bridges sparse returns, never a 0.4 m gap (≤ 2r)"
     )
+    gap_min_length: float = Field(
+        1.0, ge=0, description="m; a strip that closing bridged, this long and no wider than it can "
+        "bridge, is the gap between two neighbours and is cut open again (0: never)")
     max_hole_area: float = Field(12.0, ge=0, description="m²; holes up to this (unseen roofs) are filled")
     min_roof_width: float = Field(
         0.7, ge=0, description="m; longer holes narrower than this are gaps between cars, not roofs"
@@ -183,7 +186,9 @@ class FilterConfig(_Stage):
     l_min: Eq. 2 alone keeps a pillar (tall, many points, vertical spread)."""
 
     n_min: int = Field(300, ge=1, description="minimum points")
-    h_min: float = Field(1.1, ge=0, description="m; lowest allowed top height (bins, cones, boxes are lower)")
+    h_min: float = Field(1.25, ge=0, description="m; lowest allowed top height (cars are ≥ 1.4 m but "
+                         "for a few sports cars; trolleys, motorcycles, bins, cones, pallets top out "
+                         "at 1.0–1.15 m)")
     h_max: float = Field(2.3, gt=0, description="m; highest allowed top height")
     l_min: float = Field(1.5, ge=0, description="m; shortest allowed footprint length (ours; rejects pillars)")
     l_max: float = Field(6.5, gt=0, description="m; longest allowed footprint length")

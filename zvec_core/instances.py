@@ -199,6 +199,45 @@ def _row_of_small_things(xy: np.ndarray, config: FilterConfig) -> str | None:
     return None
 
 
+def _gap_beside(u: np.ndarray, config: FilterConfig) -> tuple[float, np.ndarray] | None:
+    """A cut across ``u`` (an axis of a footprint wider than ``w_max``: two things) at the
+    deepest narrow valley of the point profile: a 5 cm slice holding at most 40 % of the
+    lower of the peaks within 0.6 m on either side, the valley (below half that peak) at
+    most 0.6 m wide, a vehicle width (``w_min``) on one side and 10 cm or more on the other.
+    That is a car that closing joined to the side of its neighbour 0.15–0.3 m away (mirrors
+    and ghost returns in the gap: it is not empty); the neighbour's side is then a sliver
+    the filter rejects on its own. The empty inside of a vehicle whose roof was not seen is
+    a wide valley, not a cut. (ratio, left side) or None."""
+    lo, hi = np.percentile(u, [0.5, 99.5])
+    edges = np.arange(lo, hi + 0.05, 0.05)
+    if len(edges) < 6:
+        return None
+    counts, _ = np.histogram(u, edges)
+    reach, n = 12, len(counts)
+    best = None
+    for k in range(2, n - 2):
+        cut = edges[k] + 0.025
+        near, far = cut - lo, hi - cut
+        if min(near, far) < 0.1 or max(near, far) < config.w_min:
+            continue
+        peak = min(counts[max(k - reach, 0):k].max(), counts[k + 1:k + 1 + reach].max())
+        if peak <= 0 or counts[k] > 0.4 * peak:
+            continue
+        low = counts < 0.5 * peak
+        a = k
+        while a > 0 and low[a - 1]:
+            a -= 1
+        b = k
+        while b < n - 1 and low[b + 1]:
+            b += 1
+        if b - a + 1 > reach:
+            continue
+        ratio = counts[k] / peak
+        if best is None or ratio < best[0]:
+            best = (float(ratio), u < cut)
+    return best
+
+
 def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: int = 2) -> list[np.ndarray]:
     """``idx`` as it is, or in pieces if its footprint is wider than ``w_max`` or longer than
     ``l_max`` and a gap crosses it: along each rectangle axis, the emptiest 5 cm slice in
@@ -226,6 +265,10 @@ def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: in
         ratio = counts[k] / max(np.median(counts[counts > 0]), 1)
         if ratio <= 0.15 and (best is None or ratio < best[0]):
             best = (ratio, u < cut)
+    if best is None and width > config.w_max:  # either axis: trimmed, the "width" may be the longer
+        found = [g for g in (_gap_beside(xy @ np.array([np.cos(a), np.sin(a)]), config),
+                             _gap_beside(xy @ np.array([-np.sin(a), np.cos(a)]), config)) if g]
+        best = min(found, key=lambda g: g[0]) if found else None
     if best is None:
         return [idx]
     left = best[1]

@@ -144,8 +144,8 @@ def test_filter_reasons_and_stats(rng):
     stats = instance_stats(van, FLAT, cfg)
     assert check(stats, cfg) is None and stats.length == pytest.approx(5.2, abs=0.05)
     assert check(instance_stats(van[:100], FLAT, cfg), cfg) == "points 100 < n_min 300"
-    flat = np.c_[rng.random((3000, 2)) * [4, 2], 1.2 + rng.random(3000) * 0.05]
-    assert "σ_z" in check(instance_stats(flat, FLAT, cfg), cfg)  # a flat slab at 1.2 m
+    flat = np.c_[rng.random((3000, 2)) * [4, 2], 1.4 + rng.random(3000) * 0.05]
+    assert "σ_z" in check(instance_stats(flat, FLAT, cfg), cfg)  # a flat slab at 1.4 m
     low = np.c_[rng.random((3000, 2)) * [4, 2], np.r_[np.full(2500, 0.2), np.full(500, 1.3)]]
     assert check(instance_stats(low, FLAT, cfg), cfg).startswith("elevated fraction 0.17")
 

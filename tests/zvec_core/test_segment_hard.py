@@ -43,8 +43,9 @@ def test_slivers_walls_and_small_things_are_rejected_for_their_width(rng):
     assert check(instance_stats(side, FLAT, cfg), cfg).startswith("width 0.50 m < w_min 1.3 m")
     wall = np.c_[rng.random((3000, 2)) * [4.3, 0.2], rng.random(3000) * 1.95 + 0.05]
     assert "< w_min" in check(instance_stats(wall, FLAT, cfg), cfg)
+    # touring motorcycles with windscreens, 1.35 m tall: above h_min
     motorcycles = np.concatenate([np.c_[rng.random((800, 2)) * [0.8, 2.1] + [1.2 * k, 0],
-                                        rng.random(800) * 1.2] for k in range(4)])
+                                        rng.random(800) * 1.37] for k in range(4)])
     from zvec_core.instances import _row_of_small_things
 
     assert check(instance_stats(motorcycles, FLAT, cfg), cfg) is None  # Eq. 2 and the sizes pass them…
@@ -89,3 +90,76 @@ def test_every_accepted_instance_is_vehicle_shaped_on_a_hard_level():
         if i.accepted:
             assert 1.3 <= i.stats.width <= 2.7 and 0 < i.confidence <= 1, i.stats
             assert np.mean(label[i.indices] >= 0) > 0.5  # not mostly background
+
+
+def _ring(rng, n, length, width, x0=0.0, y0=0.0, wall=0.12):
+    """BEV points of a vehicle whose roof the scanner did not see: its outline only."""
+    u = rng.random((n, 2)) * [length, width]
+    edge = rng.integers(0, 4, n)
+    u[edge == 0, 1] = rng.random(np.count_nonzero(edge == 0)) * wall
+    u[edge == 1, 1] = width - rng.random(np.count_nonzero(edge == 1)) * wall
+    u[edge == 2, 0] = rng.random(np.count_nonzero(edge == 2)) * wall
+    u[edge == 3, 0] = length - rng.random(np.count_nonzero(edge == 3)) * wall
+    return u + [x0, y0]
+
+
+def test_a_car_joined_to_its_neighbours_side_is_cut_at_the_gap_not_inside():
+    """A car 0.18 m from its neighbour, of which only the near side was seen (a 0.45 m
+    sliver), joined by closing and a mirror in the gap (not empty: 60 % fewer points, not
+    95 %): the union, 2.8 m wide, is cut at the gap — the car whole, the sliver apart (the
+    filter rejects it on its own). The car is roofless, its empty inside a wide valley of
+    the profile that is not cut (was: the whole union rejected as too wide, the car missed)."""
+    from zvec_core.instances import _split_wide
+
+    rng = np.random.default_rng(5)
+    car = _ring(rng, 6000, 4.6, 2.1)  # outline of a 2.1 m wide (mirrors) car
+    sliver = rng.random((1500, 2)) * [4.6, 0.45] + [0.0, 2.1 + 0.18]
+    mirror = np.c_[rng.uniform(1.0, 1.3, 60), rng.uniform(2.1, 2.28, 60)]
+    xy = np.concatenate([car, sliver, mirror])
+    cfg = FilterConfig()
+    parts = _split_wide(xy, np.arange(len(xy)), cfg)
+    assert len(parts) == 2
+    big, small = sorted(parts, key=len, reverse=True)
+    assert np.count_nonzero(big < 6000) == 6000  # every point of the car in one piece
+    assert np.count_nonzero(small >= 6000) >= 1400  # the sliver is the other
+    widths = [instance_stats(np.c_[xy[p], np.full(len(p), 1.5)], FLAT, cfg).width for p in (big, small)]
+    assert 2.0 <= widths[0] <= 2.3 and widths[1] < cfg.w_min
+    alone = _ring(rng, 6000, 4.6, 2.1)  # on its own the roofless car is never cut
+    assert len(_split_wide(alone, np.arange(len(alone)), cfg)) == 1
+
+
+def test_cars_with_their_nose_on_the_wall_are_not_taken_away_with_it():
+    """Vans and pickups, noses 0–2 cm from the wall, a 1.35–1.5 m scanner that sees no roof:
+    each one's thin outline and the wall are one thin structure, and only the wall's
+    straight run goes (was: 3 of these 12 vehicles removed with the wall, no instance at
+    all; the corner bay's, beside the side wall too, is still lost). No accepted instance is
+    the wall or holds much of it."""
+    g = make_level(LevelConfig(seed=23, bays=6, fill=1.0, wall_gap=(0.0, 0.02), negatives=0,
+                               scanner_height=(1.35, 1.5), size_scale=(0.6, 1.0),
+                               families=("van", "pickup"), points=1_500_000, surface_density=50))
+    cleaned, inst = _segment(g)
+    label, cls = g.label[cleaned.index], g.cls[cleaned.index]
+    size = np.bincount(label[label >= 0])
+    held = np.zeros(len(size), bool)
+    for i in inst:
+        lab = label[i.indices]
+        ids, n = np.unique(lab[lab >= 0], return_counts=True)
+        held[ids[n >= 0.5 * size[ids]]] = True
+    counted = [v["id"] for v in g.vehicles if size[v["id"]] >= 1000]
+    lost = [v for v in counted if not held[v]]
+    assert len(counted) == 12 and len(lost) <= 1, lost
+    accepted = [i for i in inst if i.accepted]
+    assert len(accepted) >= 6
+    for i in accepted:
+        assert np.mean(cls[i.indices] == LEVEL_CLASSES["wall"]) < 0.05, i.stats
+
+
+def test_trolleys_and_motorcycles_are_too_low_for_a_vehicle():
+    """Cars are 1.4 m tall or more; a trolley bay and a motorcycle beside it top out at
+    1.0–1.15 m (a tune scene accepted such a pair as a 2.0 m × 1.6 m vehicle)."""
+    rng = np.random.default_rng(9)
+    cfg = FilterConfig()
+    pair = np.c_[rng.random((4000, 2)) * [2.0, 1.6], rng.random(4000) * 1.14]
+    assert check(instance_stats(pair, FLAT, cfg), cfg).startswith("height 1.13 m < h_min 1.25 m")
+    city_car = np.c_[rng.random((4000, 2)) * [3.5, 1.6], 0.2 + rng.random(4000) * 1.22]
+    assert check(instance_stats(city_car, FLAT, cfg), cfg) is None

@@ -61,7 +61,7 @@ class ClassicalSegmenter:
         if r > 0:
             kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
             closed = cv2.morphologyEx(closed, cv2.MORPH_CLOSE, kernel)
-        closed = closed.astype(bool)
+        closed = closed.astype(bool) & ~_gap_strips(elevated, closed.astype(bool), res, cfg)
         filled = _hull_fill(closed | _roof_holes(closed, res, cfg), res, cfg)
         blobs, n = ndi.label(filled, structure=np.ones((3, 3)))
         if n == 0:
@@ -90,6 +90,31 @@ class ClassicalSegmenter:
         labels = _merge(pieces, res, cfg)
         labels[pillars] = 0  # closing and hull filling must not give a pillar back to a car
         return labels
+
+
+def _gap_strips(elevated: np.ndarray, closed: np.ndarray, res: float,
+                cfg: ClassicalSegmenterConfig) -> np.ndarray:
+    """What closing bridged that is the gap between two neighbours, to be cut open again:
+    connected runs of bridged pixels (empty in the scan, filled by closing) at least
+    ``gap_min_length`` long and no wider than the closing can bridge. Sparse returns leave
+    small holes, and a scan line's gap across a roof that is cut by mistake is merged back
+    (its pieces fit one vehicle); two neighbours side by side never are."""
+    out = np.zeros(closed.shape, bool)
+    if cfg.gap_min_length <= 0:
+        return out
+    bridged = closed & ~elevated
+    labels, n = ndi.label(bridged)
+    long_px = cfg.gap_min_length / res
+    wide_px = 2 * cfg.close_radius / res + 2
+    for lab, box in enumerate(ndi.find_objects(labels), start=1):
+        if box is None or max(box[0].stop - box[0].start, box[1].stop - box[1].start) < 0.7 * long_px:
+            continue
+        sub = labels[box] == lab
+        pts = np.argwhere(sub)[:, ::-1].astype(np.float32)
+        (_, _), (w, h), _ = cv2.minAreaRect(pts)
+        if max(w, h) + 1 >= long_px and min(w, h) + 1 <= wide_px:
+            out[box] |= sub
+    return out
 
 
 def _roof_holes(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
@@ -141,7 +166,10 @@ def _hull_fill(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
 
 def _long_thin(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
     """Pixels of long thin structures: what an opening of ``open_radius`` removes, where
-    the removed part is longer than any vehicle (walls, pipes and cable runs along them)."""
+    the removed part is longer than any vehicle (walls, pipes and cable runs along them) —
+    and of such a part only its straight runs longer than a vehicle along its own axis or
+    across it (:func:`_straight_runs`): a car whose nose touches the wall, its outline thin
+    where the roof was not seen, is one thin part with the wall, and must not go with it."""
     r = int(round(cfg.open_radius / res))
     if r <= 0 or not mask.any():
         return np.zeros(mask.shape, bool)
@@ -157,10 +185,43 @@ def _long_thin(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
         if extent <= cfg.merge_max_length:
             continue
         pts = np.argwhere(sub)[:, ::-1].astype(np.float32)
-        (_, _), (w, h), _ = cv2.minAreaRect(pts)
+        (_, _), (w, h), angle = cv2.minAreaRect(pts)
         if (max(w, h) + 1) * res > cfg.merge_max_length:
-            out[box] |= sub
+            out[box] |= _straight_runs(sub, angle, int(round(cfg.merge_max_length / res)))
     return out
+
+
+def _line_kernel(length: int, angle: float) -> np.ndarray:
+    """A one-pixel line of ``length`` at ``angle`` (degrees, image x towards y). Along an
+    image axis — walls mostly are — it is a 1 × L rectangle, which OpenCV's morphology runs
+    in time independent of L (a tilted line costs L operations per pixel)."""
+    a = angle % 180.0
+    if min(a, 180.0 - a) < 1.0:
+        return np.ones((1, length), np.uint8)
+    if abs(a - 90.0) < 1.0:
+        return np.ones((length, 1), np.uint8)
+    t = np.radians(angle)
+    kernel = np.zeros((length | 1, length | 1), np.uint8)
+    c, half = (length | 1) // 2, (length - 1) / 2
+    p0 = (int(round(c - half * np.cos(t))), int(round(c - half * np.sin(t))))
+    p1 = (int(round(c + half * np.cos(t))), int(round(c + half * np.sin(t))))
+    cv2.line(kernel, p0, p1, 1, 1)
+    return kernel
+
+
+def _straight_runs(sub: np.ndarray, angle: float, length: int) -> np.ndarray:
+    """Pixels of ``sub`` on a straight run of ``length`` pixels at ``angle`` or ``angle``
+    + 90° (the two axes of its rectangle: a wall and a wall meeting it) — breaks of up to 5
+    pixels along the run bridged (a wall's scan shadows) — each thickened by one pixel
+    within ``sub``."""
+    keep = np.zeros(sub.shape, np.uint8)
+    img = np.pad(sub.astype(np.uint8), length)
+    for a in (angle, angle + 90.0):
+        bridged = cv2.morphologyEx(img, cv2.MORPH_CLOSE, _line_kernel(7, a))
+        opened = cv2.morphologyEx(bridged, cv2.MORPH_OPEN, _line_kernel(length, a))
+        keep |= opened[length:-length, length:-length]
+    keep = cv2.dilate(keep, np.ones((3, 3), np.uint8))
+    return keep.astype(bool) & sub
 
 
 def _pillars(bev: BEVImage, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
