@@ -182,12 +182,13 @@ def _on_cancellation(flow, flow_run, state) -> None:
     their vehicle tasks stop with their process (DESIGN.md: finished vehicles are in the
     store, the next run continues from there)."""
     from prefect.client.orchestration import get_client
+    from prefect.logging.loggers import flow_run_logger
 
     with get_client(sync_client=True) as client:
         asked = _cancel_children(client, flow_run.id, f"parent scan run {flow_run.name} cancelled")
-    if asked:
-        get_run_logger().info("cancelled %d complete-vehicles run(s): %s", len(asked),
-                              ", ".join(c.name for c in asked))
+    if asked:  # the runner calls this outside the run's context: the run's logger by name
+        flow_run_logger(flow_run).info("cancelled %d complete-vehicles run(s): %s", len(asked),
+                                       ", ".join(c.name for c in asked))
 
 
 @flow(name="scan", log_prints=True, task_runner=ThreadPoolTaskRunner(max_workers=WORKERS),

@@ -46,7 +46,7 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
     """
     store = ArtifactStore(store_url)
     out_p = Path(out)
-    (out_p / "figures").mkdir(parents=True, exist_ok=True)
+    out_p.mkdir(parents=True, exist_ok=True)
     outputs_key = artifact_key("outputs", _OUTPUTS_VERSION, config, scan_key, pre_key, seg_key,
                                *[f"{v['id']}:{v.get('done_key')}:{v.get('error')}" for v in vehicles])
     reused = _reuse(out_p, outputs_key, vehicles)
@@ -54,7 +54,8 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
         write_json(out_p / "manifest.json", reused)
         write_report(out_p, reused)
         return reused
-    earlier = _begin_writing(out_p)
+    earlier = _begin_writing(out_p)  # before anything else is made in OUT
+    (out_p / "figures").mkdir(exist_ok=True)
     fetched = _from_store(store, out_p, outputs_key, vehicles, input_doc, earlier)
     if fetched is not None:  # this very run was written before, into another OUT
         (out_p / INCOMPLETE).unlink()

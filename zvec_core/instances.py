@@ -125,6 +125,9 @@ def check(stats: InstanceStats, config: FilterConfig) -> str | None:
     if stats.length < c.l_min:
         return f"length {stats.length:.2f} m < l_min {c.l_min:g} m"
     if stats.width < c.w_min:
+        if stats.width >= 0.8 and c.w_min <= stats.length <= c.w_max:  # as wide as a car, not deep
+            return (f"width {stats.width:.2f} m < w_min {c.w_min:g} m (one end seen only: "
+                    f"{stats.length:.2f} m across, {stats.width:.2f} m deep — too little to complete)")
         return f"width {stats.width:.2f} m < w_min {c.w_min:g} m (not vehicle-shaped: a side, a wall, a row of small things)"
     if stats.width > c.w_max:
         return f"width {stats.width:.2f} m > w_max {c.w_max:g} m (wider than one vehicle)"

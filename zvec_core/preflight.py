@@ -175,7 +175,11 @@ def check_out(out: Path) -> Check:
     if out.exists() and not out.is_dir():
         raise FileAccessError("is a file, not a folder: choose another --out", out)
     if out.is_dir():
-        entries = [p.name for p in out.iterdir()]
+        # a stopped run's leftovers are not someone else's files: empty folders, and
+        # temporary files of ours (".NAME.xxxx.tmp"; the next run sweeps them)
+        entries = [p.name for p in out.iterdir()
+                   if not (p.name.startswith(".") and ".tmp" in p.name)
+                   and not (p.is_dir() and not any(p.iterdir()))]
         if entries and not any(n in entries for n in _OURS):
             raise FileAccessError(
                 f"holds {len(entries)} other files and no ZVeC run: choose an empty or new folder",

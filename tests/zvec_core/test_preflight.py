@@ -156,6 +156,18 @@ def test_out_folder_checks(place, capsys):
     preflight(place / "scan.las", place / "old")
     (place / "empty").mkdir()
     preflight(place / "scan.las", place / "empty")
+    # what a run stopped while writing leaves: its INCOMPLETE mark; or, stopped sooner, an
+    # empty folder and a temporary file of ours (issue 24) — not someone else's files
+    (place / "stopped").mkdir()
+    (place / "stopped" / "INCOMPLETE").write_text("x")
+    (place / "stopped" / "scene_completed.laz").write_text("x")
+    preflight(place / "scan.las", place / "stopped")
+    (place / "killed" / "figures").mkdir(parents=True)
+    (place / "killed" / ".INCOMPLETE.k2j4.tmp").write_text("x")
+    preflight(place / "scan.las", place / "killed")
+    (place / "killed" / "figures" / "theirs.png").write_text("x")
+    assert "holds 1 other files and no ZVeC run" in _refused(
+        ["check", place / "scan.las", "--out", place / "killed"], capsys, place)
 
 
 def test_out_in_use_by_another_run(place):

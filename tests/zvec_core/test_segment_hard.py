@@ -163,3 +163,51 @@ def test_trolleys_and_motorcycles_are_too_low_for_a_vehicle():
     assert check(instance_stats(pair, FLAT, cfg), cfg).startswith("height 1.13 m < h_min 1.25 m")
     city_car = np.c_[rng.random((4000, 2)) * [3.5, 1.6], 0.2 + rng.random(4000) * 1.22]
     assert check(instance_stats(city_car, FLAT, cfg), cfg) is None
+
+
+def _outline_scan(rng, length, width, sides, n=24000, wall=0.1):
+    """Points of a vehicle seen without its roof, in a flat empty level: the faces in
+    ``sides`` ("left", "right", "front", "back"), each a vertical band 0.3–1.9 m up."""
+    parts = []
+    per = n // len(sides)
+    for side in sides:
+        h = 0.3 + rng.random(per) * 1.6
+        if side in ("left", "right"):
+            x, y = rng.random(per) * length, rng.random(per) * wall + (0.0 if side == "left" else width - wall)
+        else:
+            x, y = rng.random(per) * wall + (0.0 if side == "back" else length - wall), rng.random(per) * width
+        parts.append(np.c_[x + 3.0, y + 3.0, h])
+    floor = np.c_[rng.random((20000, 2)) * [length + 6.0, width + 6.0], rng.normal(0, 0.005, 20000)]
+    return np.concatenate(parts), floor
+
+
+@pytest.mark.parametrize("sides", [("left", "right", "front", "back"), ("left", "right", "front")],
+                         ids=["ring", "C-shape"])
+def test_a_van_whose_roof_was_not_seen_is_one_instance(sides):
+    """A 5.9 m × 2.1 m van seen only as its sides and ends (a ring in the BEV) or with one
+    end hidden too (a C): one accepted instance with the outline's points, its footprint the
+    van's — not front and back halves split at the waist, not two side slivers."""
+    rng = np.random.default_rng(11)
+    body, floor = _outline_scan(rng, 5.9, 2.1, sides)
+    xyz = np.concatenate([body, floor])
+    bev = rasterize(xyz, FLAT, resolution=SegmentConfig().resolution)
+    inst = lift_and_filter(xyz, bev, get_segmenter().segment(bev), FLAT, FilterConfig())
+    accepted = [i for i in inst if i.accepted]
+    assert len(accepted) == 1, [(i.stats.length, i.stats.width, i.reason) for i in inst]
+    held = np.count_nonzero(accepted[0].indices < len(body))
+    # 95 %, not all: the pillar detector takes short stretches of the side where a few
+    # pixels' points missed the top (2–4 % of the points here; README "Segmentation")
+    assert held >= 0.95 * len(body)
+    assert accepted[0].stats.length == pytest.approx(5.9, abs=0.15)
+    assert accepted[0].stats.width == pytest.approx(2.1, abs=0.15)
+
+
+def test_a_car_seen_only_at_one_end_is_rejected_saying_so(rng):
+    """The end of a car (2.0 m across) and 1.1 m of its sides: too little to complete —
+    completing it would take the end for the car's length — and the manifest says why."""
+    cfg = FilterConfig()
+    end = np.c_[rng.random((5000, 2)) * [1.1, 2.0], 0.3 + rng.random(5000) * 1.2]
+    reason = check(instance_stats(end, FLAT, cfg), cfg)
+    assert reason.startswith("width 1.10 m < w_min 1.3 m (one end seen only: 1.99 m across"), reason
+    side = np.c_[rng.random((3000, 2)) * [4.5, 0.5], 0.3 + rng.random(3000) * 1.2]
+    assert "not vehicle-shaped" in check(instance_stats(side, FLAT, cfg), cfg)
