@@ -27,8 +27,8 @@ from prefect.artifacts import (
     create_table_artifact,
     update_progress_artifact,
 )
-from prefect.futures import as_completed
 from prefect.exceptions import TerminationSignal
+from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from tasks.outputs import write_outputs
@@ -166,16 +166,6 @@ def _cancel_children(client, run_id, message: str) -> list:
     return asked
 
 
-def _cancel_own_children(message: str) -> None:
-    from prefect.client.orchestration import get_client
-    from prefect.context import FlowRunContext
-
-    ctx = FlowRunContext.get()
-    if ctx is not None and ctx.flow_run is not None:
-        with get_client(sync_client=True) as client:
-            _cancel_children(client, ctx.flow_run.id, message)
-
-
 def _on_cancellation(flow, flow_run, state) -> None:
     """Cancel in the UI / ``prefect flow-run cancel`` of a scan run: the Prefect server does
     not cancel runs started by ``run_deployment``, so the scan cancels its own children, and
@@ -204,7 +194,7 @@ def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None
     store = store or default_store()
     with stage("preflight", scan):
         cfg, _ = preflight(scan, out, config or {}, store)
-    with run_lock(out), interrupt.on_interrupt(_canceller()):
+    with run_lock(out), interrupt.on_interrupt(_canceller(cancel_self=True)):
         try:
             return _scan(scan, out, cfg, store, redo)
         except TerminationSignal:
@@ -214,14 +204,15 @@ def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None
             # not cancel runs started by run_deployment); the on_cancellation hook repeats it
             # for a run killed before it got here.
             with contextlib.suppress(Exception):
-                _cancel_own_children("parent scan run cancelled")
+                _canceller(cancel_self=False)()
             raise
 
 
-def _canceller():
-    """What ends this flow run Cancelled on the server when ``zvec run`` is interrupted, not
-    Running forever. The run's context is read here: the clean-up runs in another thread,
-    which does not see it."""
+def _canceller(cancel_self: bool):
+    """What cancels this flow run's children on the server — and, for ``zvec run``
+    interrupted, ends the run itself Cancelled, not Running forever (``cancel_self``). The
+    run's context is read here: ``zvec run``'s clean-up runs in another thread, which does
+    not see it."""
     from prefect.client.orchestration import get_client
     from prefect.context import FlowRunContext
     from prefect.states import Cancelled
@@ -233,9 +224,11 @@ def _canceller():
 
     def cancel() -> None:
         with client:
-            client.set_flow_run_state(run_id, Cancelled(message="interrupted (Ctrl-C or SIGTERM)"),
-                                      force=True)
-            _cancel_children(client, run_id, "parent scan run interrupted")
+            if cancel_self:
+                client.set_flow_run_state(run_id, Cancelled(message="interrupted (Ctrl-C or SIGTERM)"),
+                                          force=True)
+            _cancel_children(client, run_id, "parent scan run " + ("interrupted" if cancel_self
+                                                                   else "cancelled"))
     return cancel
 
 

@@ -13,6 +13,7 @@ from prefect import task
 from zvec_core.cloud import PointCloud
 from zvec_core.config import worker_threads
 from zvec_core.figures import save_vehicle
+from zvec_core.interrupt import is_temporary
 from zvec_core.io import atomic_write, write_cloud
 from zvec_core.metrics import chamfer, kl_occupancy, no_reference_metrics, uniform_resample
 from zvec_core.preprocess import PreprocessRecord
@@ -117,8 +118,9 @@ def _begin_writing(out: Path) -> list[str]:
     this run is stopped half-way (the next run replaces it all). Temporary files that a
     killed run left are removed (this run holds OUT's lock: nobody else writes here).
     Returns the files the earlier run's stamp lists."""
-    for p in list(out.rglob(".*.tmp")) + list(out.rglob(".*.tmp-*")):
-        p.unlink(missing_ok=True)
+    for p in list(out.rglob(".*")):
+        if p.is_file() and is_temporary(p.name):
+            p.unlink(missing_ok=True)
     try:
         earlier = list(json.loads((out / _STAMP).read_text()).get("files", {}))
     except (OSError, json.JSONDecodeError, AttributeError):

@@ -51,6 +51,12 @@ CLEANUP_SECONDS = 1.0  # all cleanups together; the process ends even if one han
 CHILD_GRACE_SECONDS = 0.4
 
 
+def is_temporary(name: str) -> bool:
+    """Whether a file name is one of ZVeC's temporary names: ``.NAME.xxxx.tmp`` (atomic
+    writes) or ``.NAME.tmp-xxxx`` (files copied from the store)."""
+    return name.startswith(".") and (name.endswith(".tmp") or ".tmp-" in name)
+
+
 @contextlib.contextmanager
 def temporary(path: str | os.PathLike, fs=None) -> Iterator[None]:
     """Register ``path`` (a temporary file being written; on ``fs`` if given) for removal

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from .config import RunConfig, load_config, read_config_file
 from .errors import ConfigError, FileAccessError, InputError, ModelUnavailableError
+from .interrupt import is_temporary
 
 #: peak resident bytes per input point of a whole run (README "Pipeline speed": 10 M points
 #: in 2.83 GB), with a margin
@@ -176,10 +177,9 @@ def check_out(out: Path) -> Check:
         raise FileAccessError("is a file, not a folder: choose another --out", out)
     if out.is_dir():
         # a stopped run's leftovers are not someone else's files: empty folders, and
-        # temporary files of ours (".NAME.xxxx.tmp"; the next run sweeps them)
+        # temporary files of ours (the next run sweeps them)
         entries = [p.name for p in out.iterdir()
-                   if not (p.name.startswith(".") and ".tmp" in p.name)
-                   and not (p.is_dir() and not any(p.iterdir()))]
+                   if not is_temporary(p.name) and not (p.is_dir() and not any(p.iterdir()))]
         if entries and not any(n in entries for n in _OURS):
             raise FileAccessError(
                 f"holds {len(entries)} other files and no ZVeC run: choose an empty or new folder",
