@@ -27,6 +27,7 @@ from prefect.artifacts import (
     create_table_artifact,
     update_progress_artifact,
 )
+from prefect.context import FlowRunContext
 from prefect.exceptions import TerminationSignal
 from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
@@ -152,18 +153,28 @@ def complete_via_deployment(deployment: str, store: str, items: list[dict], conf
 WORKERS = worker_threads()
 
 
-def _cancel_children(client, run_id, message: str) -> list:
-    """Ask every unfinished child run of flow run ``run_id`` (the complete-vehicles runs on
-    the gpu pool) to cancel; their worker then stops them. Returns those asked."""
-    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterParentFlowRunId
-    from prefect.states import Cancelling
+def _set_state(client, run_id, state_type: str, message: str) -> None:
+    """Force a flow run's state with one plain request. Plain JSON, not Prefect's pydantic
+    models, because this also runs in ``zvec run``'s interrupt clean-up: pydantic builds some
+    models on first use under one global lock, and a Ctrl-C can stop the main thread while
+    it holds that lock for ever (seen: the clean-up waited on it while the main thread had
+    been stopped building an artifact model)."""
+    client.request("POST", "/flow_runs/{id}/set_state", path_params={"id": str(run_id)},
+                   json={"state": {"type": state_type, "name": state_type.title(),
+                                   "message": message}, "force": True}).raise_for_status()
 
-    children = client.read_flow_runs(flow_run_filter=FlowRunFilter(
-        parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[run_id])))
-    asked = [c for c in children if not c.state or not c.state.is_final()]
+
+def _cancel_children(client, run_id, message: str) -> list[str]:
+    """Ask every unfinished child run of flow run ``run_id`` (the complete-vehicles runs on
+    the gpu pool) to cancel; their worker then stops them. Returns the names of those asked."""
+    response = client.request("POST", "/flow_runs/filter", json={
+        "flow_runs": {"parent_flow_run_id": {"any_": [str(run_id)]}}})
+    response.raise_for_status()
+    final = {"COMPLETED", "FAILED", "CANCELLED", "CRASHED"}
+    asked = [c for c in response.json() if (c.get("state") or {}).get("type") not in final]
     for child in asked:
-        client.set_flow_run_state(child.id, Cancelling(message=message), force=True)
-    return asked
+        _set_state(client, child["id"], "CANCELLING", message)
+    return [c["name"] for c in asked]
 
 
 def _on_cancellation(flow, flow_run, state) -> None:
@@ -178,7 +189,7 @@ def _on_cancellation(flow, flow_run, state) -> None:
         asked = _cancel_children(client, flow_run.id, f"parent scan run {flow_run.name} cancelled")
     if asked:  # the runner calls this outside the run's context: the run's logger by name
         flow_run_logger(flow_run).info("cancelled %d complete-vehicles run(s): %s", len(asked),
-                                       ", ".join(c.name for c in asked))
+                                       ", ".join(asked))
 
 
 @flow(name="scan", log_prints=True, task_runner=ThreadPoolTaskRunner(max_workers=WORKERS),
@@ -194,18 +205,59 @@ def scan_flow(scan: str, out: str, config: dict | None = None, store: str | None
     store = store or default_store()
     with stage("preflight", scan):
         cfg, _ = preflight(scan, out, config or {}, store)
-    with run_lock(out), interrupt.on_interrupt(_canceller(cancel_self=True)):
-        try:
-            return _scan(scan, out, cfg, store, redo)
-        except TerminationSignal:
-            # a worker's SIGTERM: Cancel in the UI / `prefect flow-run cancel`. Prefect's task
-            # runner then waits for the running tasks, and a complete-on-gpu-pool task waits
-            # for its child run: so the children are cancelled now (the Prefect server does
-            # not cancel runs started by run_deployment); the on_cancellation hook repeats it
-            # for a run killed before it got here.
-            with contextlib.suppress(Exception):
-                _canceller(cancel_self=False)()
-            raise
+    ctx = FlowRunContext.get()
+    run_id = str(ctx.flow_run.id) if ctx is not None and ctx.flow_run is not None else None
+    with run_lock(out, run_id) as lock:
+        if lock.previous is not None and lock.previous.run not in (None, run_id):
+            _report_unfinished(lock.previous.run, out)
+        cancel = _canceller(cancel_self=True)
+
+        def stopped() -> None:  # zvec run interrupted: tell the server, then free the lock file
+            cancel()
+            lock.release_file()  # not reached if the server did not answer in time: then the
+            # file keeps this run's id and the next run on OUT reports it (_report_unfinished)
+
+        with interrupt.on_interrupt(stopped):
+            try:
+                return _scan(scan, out, cfg, store, redo)
+            except TerminationSignal:
+                # a worker's SIGTERM: Cancel in the UI / `prefect flow-run cancel`. Prefect's
+                # task runner then waits for the running tasks, and a complete-on-gpu-pool task
+                # waits for its child run: so the children are cancelled now (the Prefect
+                # server does not cancel runs started by run_deployment); the on_cancellation
+                # hook repeats it for a run killed before it got here.
+                with contextlib.suppress(Exception):
+                    _canceller(cancel_self=False)()
+                raise
+
+
+def _report_unfinished(run_id: str, out: str) -> None:
+    """The run on OUT before this one ended without telling the Prefect server (kill -9, a
+    crash, or an interrupt the server did not answer in time): its lock file still names it.
+    If the server still shows it unfinished, end it Crashed (Cancelled if it was being
+    cancelled) and cancel its children, so that no run stays Running for ever. A run from
+    another server (unknown id here) is left alone; nothing here fails the run."""
+    from uuid import UUID
+
+    from prefect.client.orchestration import get_client
+    from prefect.exceptions import ObjectNotFound
+
+    logger = get_run_logger()
+    try:
+        with get_client(sync_client=True) as client:
+            try:
+                previous = client.read_flow_run(UUID(run_id))
+            except (ObjectNotFound, ValueError):
+                return
+            if previous.state is None or previous.state.is_final():
+                return
+            why = f"ended without reporting (killed or interrupted); found by the next run on {out}"
+            state = "CANCELLED" if previous.state.type.value == "CANCELLING" else "CRASHED"
+            _set_state(client, previous.id, state, why)
+            _cancel_children(client, previous.id, f"parent scan run {previous.name} {why}")
+        logger.warning("flow run %s %s: marked %s", previous.name, why, state.title())
+    except Exception as exc:  # noqa: BLE001 - bookkeeping of an old run never fails this one
+        logger.warning("could not report the earlier run %s on %s: %s", run_id, out, exc)
 
 
 def _canceller(cancel_self: bool):
@@ -214,8 +266,6 @@ def _canceller(cancel_self: bool):
     run's context is read here: ``zvec run``'s clean-up runs in another thread, which does
     not see it."""
     from prefect.client.orchestration import get_client
-    from prefect.context import FlowRunContext
-    from prefect.states import Cancelled
 
     ctx = FlowRunContext.get()
     if ctx is None or ctx.flow_run is None:
@@ -225,8 +275,7 @@ def _canceller(cancel_self: bool):
     def cancel() -> None:
         with client:
             if cancel_self:
-                client.set_flow_run_state(run_id, Cancelled(message="interrupted (Ctrl-C or SIGTERM)"),
-                                          force=True)
+                _set_state(client, run_id, "CANCELLED", "interrupted (Ctrl-C or SIGTERM)")
             _cancel_children(client, run_id, "parent scan run " + ("interrupted" if cancel_self
                                                                    else "cancelled"))
     return cancel

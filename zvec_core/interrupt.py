@@ -12,9 +12,11 @@ return to it), and a helper thread:
 
 1. prints one line: ``interrupted during <stage>; finished work is kept in the store —
    rerun to continue``;
-2. runs the registered cleanups, each bounded in time: temporary files being written are
-   removed (every writer registers its temporary name, :func:`temporary`), the run lock file,
-   and, against a real Prefect server, the flow run is set Cancelled;
+2. runs the registered cleanups, together bounded in time: temporary files being written are
+   removed (every writer registers its temporary name, :func:`temporary`), the flow run is
+   set Cancelled on the Prefect server and then the run lock file removed (if the server
+   does not answer in time, the lock file keeps the run's id and the next run on OUT
+   reports it);
 3. stops every child process (the temporary Prefect server and anything it started),
    SIGTERM then SIGKILL;
 4. ends the process with 130 (SIGINT) or 143 (SIGTERM), ``os._exit``, so no worker thread
@@ -47,8 +49,10 @@ _signalled = 0
 stage = "startup"
 _status = None  # a rich Status (spinner) to stop before the line is printed
 
-CLEANUP_SECONDS = 1.0  # all cleanups together; the process ends even if one hangs
-CHILD_GRACE_SECONDS = 0.4
+# all cleanups together (they run at once); the process ends even if one hangs (what the
+# Prefect server is not told in time, the next run on OUT reports: zvec_core.runlock)
+CLEANUP_SECONDS = 1.5
+CHILD_GRACE_SECONDS = 0.3
 
 
 def is_temporary(name: str) -> bool:
@@ -154,13 +158,11 @@ def _run_cleanups(deadline: float) -> None:
                 os.unlink(path)
             else:
                 fs.rm(path)
-    for fn in cleanups:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            return
-        t = threading.Thread(target=_quietly, args=(fn,), daemon=True)
+    threads = [threading.Thread(target=_quietly, args=(fn,), daemon=True) for fn in cleanups]
+    for t in threads:
         t.start()
-        t.join(left)
+    for t in threads:
+        t.join(max(0.0, deadline - time.monotonic()))
 
 
 def _snapshot(d: dict) -> list:

@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from flows.local_prefect import LocalPrefect
+from zvec_core.runlock import lock_path
 from zvec_core.synth import GarageConfig, make_garage, save_scan
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -97,6 +98,13 @@ def _group_left(pgid: int) -> list[str]:
     return left
 
 
+def _runs_on(world, out: Path) -> list:
+    from prefect.client.orchestration import SyncPrefectClient
+
+    with SyncPrefectClient(world["env"]["PREFECT_API_URL"]) as client:
+        return [r for r in client.read_flow_runs() if r.parameters.get("out") == str(out)]
+
+
 def _strays(*folders: Path) -> list[str]:
     return [str(p) for f in folders if f.exists() for p in f.rglob("*")
             if ".tmp" in p.name or p.name == "INCOMPLETE"]
@@ -105,8 +113,6 @@ def _strays(*folders: Path) -> list[str]:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 @pytest.mark.parametrize("stage", STAGES)
 def test_signal_in_a_stage_stops_cleanly_and_the_rerun_matches(world, stage, sig):
-    from prefect.client.orchestration import SyncPrefectClient
-
     d = world["dir"] / f"{stage}-{sig.name}"
     out, store = d / "out", d / "store"
     cmd = [str(ZVEC), "run", str(world["scan"]), "--out", str(out), "--store", str(store)]
@@ -123,9 +129,13 @@ def test_signal_in_a_stage_stops_cleanly_and_the_rerun_matches(world, stage, sig
     # the store holds only complete artifacts; no temporary file anywhere
     assert [p for p in store.rglob("*") if ".tmp" in p.name] == []
     assert [p for p in out.rglob("*") if ".tmp" in p.name] == [] if out.exists() else True
-    with SyncPrefectClient(world["env"]["PREFECT_API_URL"]) as client:
-        mine = [r for r in client.read_flow_runs() if r.parameters.get("out") == str(out)]
-    assert [r.state.type.value for r in mine] == ["CANCELLED"]  # not left Running
+    mine = _runs_on(world, out)
+    assert len(mine) == 1
+    if mine[0].state.type.value != "CANCELLED":
+        # the server did not answer within the clean-up's time: the lock file kept the run's
+        # id, for the rerun to report (CI saw this once, on a loaded machine)
+        assert mine[0].state.type.value == "RUNNING"
+        assert str(mine[0].id) in lock_path(out).read_text()
 
     finished = {p: p.stat().st_mtime_ns for p in store.rglob("_artifact.json")}
     res = subprocess.run(cmd, env={**world["env"], "ZVEC_LOG_DIR": str(d / "logs2")},
@@ -133,10 +143,33 @@ def test_signal_in_a_stage_stops_cleanly_and_the_rerun_matches(world, stage, sig
     assert res.returncode == 0, res.stdout + res.stderr
     assert _outputs(out) == _outputs(world["reference"])
     assert _strays(out, store) == []
+    assert [r.state.type.value for r in _runs_on(world, out) if r.id == mine[0].id] in (
+        [["CANCELLED"], ["CRASHED"]])  # never left Running
+    assert not lock_path(out).exists()
     # what the interrupted run finished (stages, vehicles) was taken from the store, not redone
     assert {p: p.stat().st_mtime_ns for p in finished} == finished
     if stage != "preprocess":
         assert len(finished) >= 2  # the scan and its cleaned cloud at least
+
+
+def test_a_run_killed_is_reported_by_the_next_run(world, tmp_path):
+    """kill -9 leaves the flow run Running on the server; the next run on the same OUT finds
+    its id in the lock file it left and ends it Crashed, then completes as usual."""
+    out, store = tmp_path / "out", tmp_path / "store"
+    cmd = [str(ZVEC), "run", str(world["scan"]), "--out", str(out), "--store", str(store)]
+    code, _, _, left = _interrupt(cmd, world["env"], tmp_path / "logs", "complete", signal.SIGKILL)
+    assert code == -signal.SIGKILL and left == []
+    (killed,) = _runs_on(world, out)
+    assert killed.state.type.value == "RUNNING" and str(killed.id) in lock_path(out).read_text()
+    res = subprocess.run(cmd, env={**world["env"], "ZVEC_LOG_DIR": str(tmp_path / "logs2")},
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+    states = {r.id: r.state for r in _runs_on(world, out)}
+    assert states[killed.id].type.value == "CRASHED"
+    assert "ended without reporting" in states[killed.id].message
+    assert [s.type.value for i, s in states.items() if i != killed.id] == ["COMPLETED"]
+    assert _outputs(out) == _outputs(world["reference"])
+    assert not lock_path(out).exists()
 
 
 def test_sigterm_stops_the_temporary_prefect_server(world, tmp_path):

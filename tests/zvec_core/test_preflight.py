@@ -4,8 +4,12 @@ verified. Times are printed by `benchmarks/preflight.py`, not asserted here."""
 
 from __future__ import annotations
 
+import fcntl
 import importlib.util
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import laspy
 import numpy as np
@@ -249,3 +253,36 @@ def test_zvec_check_prints_what_it_verified_and_writes_nothing(place, capsys):
                 "output folder", "new folder", "store", "segmenter", "completer", "ready"):
         assert row in out
     assert sorted(place.rglob("*")) == before
+
+
+def test_the_lock_file_names_a_run_that_ended_without_removing_it(place):
+    """kill -9 leaves the file (not the lock): the next holder reads who it was."""
+    out = place / "killed-run"
+    code = ("import os, sys; from zvec_core.runlock import run_lock; "
+            f"held = run_lock({str(out)!r}, 'run-1234'); held.__enter__(); os._exit(9)")
+    child = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2])
+    assert child.returncode == 9 and lock_path(out).exists()
+    assert holder(out) is None  # the lock died with its process
+    with run_lock(out, "run-5678") as lock:
+        assert lock.previous.run == "run-1234" and lock.previous.pid not in (None, os.getpid())
+        assert lock_path(out).read_text().split() == [str(os.getpid()), "run-5678"]
+    with run_lock(out) as lock:
+        assert lock.previous is None  # a run that ended normally removed it
+
+
+def test_a_lock_file_unlinked_between_open_and_lock_is_not_the_lock(place, monkeypatch):
+    """The run that finishes unlinks its file; one that opened the old file just before must
+    not take a lock on an unlinked file (then a third run could lock a new one: two holders)."""
+    out = place / "race"
+    lock_path(out).write_text("1\n\n")
+    real, calls = fcntl.flock, []
+
+    def flock(fd, op):
+        if not calls:  # the finishing run removes its file between our open and our flock
+            calls.append(op)
+            os.unlink(lock_path(out))
+        return real(fd, op)
+
+    monkeypatch.setattr(fcntl, "flock", flock)
+    with run_lock(out):
+        assert calls and holder(out) == os.getpid()  # the lock is on the file at the path
