@@ -117,3 +117,29 @@ def test_ablation_mechanics_with_identity():
         vals = [table[v][m][0] for v in VARIANTS]
         assert max(vals) - min(vals) < 1e-9
         assert vals[0] > 0
+
+
+def test_heading_refined_on_garage_partials_of_the_second_generator():
+    """Partials as the garage scanner sees them (ends and sides, mirrors, ghosts, wheel stops):
+    the projection-peak search beats the minimum-area rectangle it starts from, which a few
+    hull points set (the mirror image and the body double a heading error across the ends)."""
+    from zvec_core.normalize import _heading_pca, _refine_with_rectangle
+    from zvec_core.synth._level import make_level
+    from zvec_core.synth.splits import split_scenes
+
+    g = make_level(split_scenes("tune", 1, bays=6)[0].config)
+    errors, rectangle = [], []
+    for v in g.vehicles:
+        if v["n_points"] < 300:
+            continue
+        pts = g.cloud.xyz[g.label == v["id"]]
+        true = np.asarray(v["heading"], dtype=float)[:2]
+        errors.append(heading_error_deg(normalize(pts)[1], true))
+        q = (pts - pts.mean(axis=0))[:, :2]
+        d = _refine_with_rectangle(q, _heading_pca(q))
+        rectangle.append(np.degrees(min(abs(np.arctan2(d[1], d[0]) - np.arctan2(true[1], true[0])) % np.pi,
+                                        np.pi - abs(np.arctan2(d[1], d[0]) - np.arctan2(true[1], true[0])) % np.pi)))
+    assert len(errors) >= 8
+    print(f"\nheading error: median {np.median(errors):.2f}° (rectangle {np.median(rectangle):.2f}°)")
+    assert np.median(errors) <= 0.5 and max(errors) <= 2.0, errors
+    assert np.median(errors) < 0.5 * np.median(rectangle), (np.median(errors), np.median(rectangle))

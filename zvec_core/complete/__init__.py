@@ -20,11 +20,17 @@ import numpy as np
 from ..config import CompleteConfig
 
 
+# which rule made a point (``Completion.rule``)
+RULE_OBSERVED, RULE_MIRROR, RULE_BODY = 0, 1, 2
+RULE_NAMES = {RULE_OBSERVED: "observed", RULE_MIRROR: "mirrored", RULE_BODY: "body"}
+
+
 @dataclass
 class Completion:
     points: np.ndarray  # (M, 3) canonical; the first N rows are the partial, unchanged
     generated: np.ndarray  # (M,) bool
     info: dict
+    rule: np.ndarray | None = None  # (M,) uint8, RULE_*: which rule made each point
 
     @property
     def n_generated(self) -> int:

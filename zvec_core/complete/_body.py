@@ -265,13 +265,18 @@ class Body:
 
 def thin(points: np.ndarray, size: float) -> np.ndarray:
     """One point per voxel of edge ``size`` (the first in each)."""
+    return points[thin_index(points, size)]
+
+
+def thin_index(points: np.ndarray, size: float) -> np.ndarray:
+    """Indices (ascending) of :func:`thin`'s points."""
     if len(points) == 0:
-        return points
+        return np.zeros(0, np.intp)
     key = np.floor((points - points.min(axis=0)) / size).astype(np.int64)
     dims = key.max(axis=0) + 1
     flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
     _, first = np.unique(flat, return_index=True)
-    return points[np.sort(first)]
+    return np.sort(first)
 
 
 def _highest(tops):

@@ -46,8 +46,8 @@ from scipy.spatial import cKDTree
 
 from ..config import PriorConfig
 from ..geometry import pca_normals
-from . import Completion
-from ._body import fit_body, thin
+from . import RULE_BODY, RULE_MIRROR, Completion
+from ._body import fit_body, thin, thin_index
 
 # outer surface of a unit-length car in the canonical frame (sides, roof/hood, ends), ≈
 _SURFACE_AREA = 1.6
@@ -236,7 +236,7 @@ class PriorCompleter:
             info.update(fit)
             z0 = body.z0
         info.update(z0=z0, symmetry_residual=residual, spacing=spacing, observed_spacing=observed)
-        generated = []
+        generated, rules = [], []
         mirrored = np.zeros((0, 3))
         if cfg.symmetry:
             m = thin(p, spacing)  # one mirrored point per generated-spacing voxel
@@ -244,6 +244,7 @@ class PriorCompleter:
             d, _ = tree.query(m, k=1, distance_upper_bound=cover)
             mirrored = m[~np.isfinite(d)]
             generated.append(mirrored)
+            rules.append(RULE_MIRROR)
         if body is not None:
             skin = body.sample(spacing)
             d, _ = tree.query(skin, k=1, distance_upper_bound=cover)
@@ -260,11 +261,15 @@ class PriorCompleter:
                     anchors = np.concatenate([anchors, mirror])
                 surf = conform(surf, skin, anchors, sigma=sigma, cap=cfg.conform_cap)
             generated.append(surf)
+            rules.append(RULE_BODY)
         gen = np.concatenate(generated) if generated else np.zeros((0, 3))
-        gen = thin(gen, spacing)
-        if len(gen) > cfg.max_points:
-            gen = gen[np.random.default_rng(cfg.seed).choice(len(gen), cfg.max_points, replace=False)]
+        rule = np.concatenate([np.full(len(g), r, np.uint8) for g, r in zip(generated, rules)]) \
+            if generated else np.zeros(0, np.uint8)
+        keep = thin_index(gen, spacing)
+        if len(keep) > cfg.max_points:
+            keep = np.sort(np.random.default_rng(cfg.seed).choice(keep, cfg.max_points, replace=False))
+        gen, rule = gen[keep], rule[keep]
         info["seconds"] = time.perf_counter() - t0
         points = np.concatenate([p, gen])
         flags = np.r_[np.zeros(len(p), bool), np.ones(len(gen), bool)]
-        return Completion(points, flags, info)
+        return Completion(points, flags, info, rule=np.r_[np.zeros(len(p), np.uint8), rule])
