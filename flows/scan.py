@@ -67,8 +67,8 @@ def stage(name: str, scan: str | None = None):
     """Name the stage that is running (the CLI's progress line reads the log message) and
     turn an unexpected exception in it into :class:`StageError` naming it; bad input
     (:class:`ZvecError`) passes through, with the scan's path when it names no file."""
+    interrupt.set_stage(name)  # first: a signal right after the log line names this stage
     get_run_logger().info("stage %s", name)
-    interrupt.set_stage(name)
     try:
         yield
     except ZvecError as exc:

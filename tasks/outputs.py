@@ -179,11 +179,14 @@ def _write_vehicle(store: ArtifactStore, out_p: Path, scan: PointCloud, inst: di
         doc.update(status="failed", reason=v.get("error") or "completion failed", cache="miss")
         return doc, None
     rows, generated, transform, done = restore(store, v["canon_key"], v["done_key"])
-    gen_attrs = {"completed": done.attributes["generated"]}
+    gen = done.attributes["generated"].astype(bool)
+    confidence = done.attributes.get("confidence", np.where(gen, 0.0, 1.0)).astype(np.float32)
+    gen_attrs = {"completed": done.attributes["generated"], "confidence": confidence}
     write_cloud(out_p / base / "canonical_completed.ply", PointCloud(done.xyz, attributes=gen_attrs))
     completed = PointCloud(np.concatenate([scan.xyz[rows], generated]), origin=scan.origin,
                            attributes={"completed": np.r_[np.zeros(len(rows), np.uint8),
-                                                          np.ones(len(generated), np.uint8)]},
+                                                          np.ones(len(generated), np.uint8)],
+                                       "confidence": np.r_[np.ones(len(rows), np.float32), confidence[gen]]},
                            meta={k: scan.meta[k] for k in ("crs",) if k in scan.meta})
     write_cloud(out_p / base / "completed.ply", completed)
     picture = Path("figures") / f"vehicle_{inst['id']}.png"
@@ -199,7 +202,7 @@ def _write_vehicle(store: ArtifactStore, out_p: Path, scan: PointCloud, inst: di
                         "chamfer_l1_vs_partial": l1, "chamfer_l2_vs_partial": l2,
                         # on 16 384 even samples, GenPC's evaluation size (and 10× cheaper)
                         **no_reference_metrics(uniform_resample(done.xyz)), "seconds": v.get("seconds")})
-    return doc, RestoredInstance(inst["id"], rows, generated)
+    return doc, RestoredInstance(inst["id"], rows, generated, confidence[gen])
 
 
 _STAMP = ".zvec-outputs.json"

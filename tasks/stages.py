@@ -201,7 +201,9 @@ def complete_instance(store_url: str, key: str, canon_key: str, config: dict) ->
     t0 = time.perf_counter()
     done = complete_mod.get_completer(CompleteConfig.model_validate(config)).complete(canonical, ground=ground)
     seconds = time.perf_counter() - t0
-    cloud = PointCloud(done.points, attributes={"generated": done.generated.astype(np.uint8)})
+    cloud = PointCloud(done.points, attributes={"generated": done.generated.astype(np.uint8),
+                                                "confidence": done.confidence.astype(np.float32),
+                                                "rule": done.rule.astype(np.uint8)})
     store.put_cloud(key, cloud, extra={"info.json": json_bytes(done.info)},
                     meta={"seconds": seconds, "generated": done.n_generated})
     return key

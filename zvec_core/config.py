@@ -253,6 +253,12 @@ class PriorConfig(_Stage):
     conform_max_sigma: float = Field(0.05, gt=0, description="canonical units; the most that reach may be")
     conform_cap: float = Field(0.03, gt=0, description="canonical units; observed points farther off the body do not pull (mirrors, clutter)")
     fit_iterations: int = Field(20, ge=1, description="most least-squares evaluations of the body fit")
+    min_confidence: float = Field(
+        0.0, ge=0, le=1,
+        description="generate no point whose confidence (README: Completion) is below this: 0.1 keeps nothing "
+        "more than ~0.7 m from the evidence (tune split: generated P@5cm 0.62 -> 0.68 at the same F@5cm; real "
+        "cut ends: recall@1% 0.18 -> 0.14, their precision 0.08 -> 0.18)",
+    )
     seed: int = Field(0, description="random seed (sampling)")
 
 

@@ -10,7 +10,8 @@ points the denoiser removed as outliers are left out) and each vehicle's measure
 all with their original attributes and index. Generated points get ``completed = 1``,
 ``index = -1``, and attributes a LAS reader can live with: intensity, gps_time and
 classification from the instance's median (mode for classification), zero for the rest.
-Every point carries ``instance_id`` (int32, -1 for the background).
+Every point carries ``instance_id`` (int32, -1 for the background) and ``confidence``
+(float32: 1 for measured points, the completer's estimate for generated ones).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ class RestoredInstance:
     id: int
     measured: np.ndarray  # (K,) int64 rows of the scan
     generated: np.ndarray  # (G, 3) float64 local coordinates of generated points
+    confidence: np.ndarray | None = None  # (G,) in [0, 1]; zeros when not given
 
 
 def generated_attributes(scan: PointCloud, measured: np.ndarray, n: int) -> dict[str, np.ndarray]:
@@ -80,6 +82,7 @@ def recompose(scan: PointCloud, background: np.ndarray, instances: list[Restored
     parts_attr = [{k: v[background] for k, v in scan.attributes.items()}]
     parts_iid = [np.full(len(background), -1, np.int32)]
     parts_done = [np.zeros(len(background), np.uint8)]
+    parts_conf = [np.ones(len(background), np.float32)]
     for inst in instances:
         m = np.asarray(inst.measured, dtype=np.int64)
         g = np.asarray(inst.generated, dtype=np.float64).reshape(-1, 3)
@@ -89,9 +92,12 @@ def recompose(scan: PointCloud, background: np.ndarray, instances: list[Restored
                        generated_attributes(scan, m, len(g))]
         parts_iid += [np.full(len(m) + len(g), inst.id, np.int32)]
         parts_done += [np.zeros(len(m), np.uint8), np.ones(len(g), np.uint8)]
+        conf = np.zeros(len(g)) if inst.confidence is None else np.asarray(inst.confidence).reshape(-1)
+        parts_conf += [np.ones(len(m), np.float32), conf.astype(np.float32)]
     attrs = {k: np.concatenate([p[k] for p in parts_attr]) for k in scan.attributes}
     attrs["instance_id"] = np.concatenate(parts_iid)
     attrs["completed"] = np.concatenate(parts_done)
+    attrs["confidence"] = np.concatenate(parts_conf)
     meta = dict(scan.meta)
     return PointCloud(np.concatenate(parts_xyz), origin=scan.origin.copy(),
                       index=np.concatenate(parts_idx), attributes=attrs, meta=meta)

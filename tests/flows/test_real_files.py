@@ -99,6 +99,10 @@ def test_zvec_run_over_the_real_file_corpus(corpus, tmp_path):
     twin, _ = tree.query(scene.world[measured][differ], k=2)
     assert len(differ) < 0.01 * len(row) and (twin[:, 1] < 1e-6).all()
     assert (~measured).sum() > 1000
+    # per-point confidence (DESIGN.md): 1 for what was measured, in [0, 1) for generated points
+    conf = scene.attributes["confidence"]
+    assert conf.dtype == np.float32 and (conf[measured] == 1).all()
+    assert (conf[~measured] >= 0).all() and (conf[~measured] < 1).all() and np.ptp(conf[~measured]) > 0.3
     # the vehicles' own files carry the CRS as WKT too (scene coordinates)
     inst = next(i for i in g["instances"] if i["status"] == "completed")
     for rel in (inst["files"]["partial"], inst["files"]["completed"]):

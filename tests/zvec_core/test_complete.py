@@ -161,3 +161,77 @@ def test_conform_brings_generated_points_nearer_the_true_surface():
         near = cKDTree(canonical).query(gen, k=1)[0] < 0.03  # where the observation is close
         err[on] = cKDTree(truth).query(gen[near], k=1)[0].mean()
     assert err[True] < 0.8 * err[False]
+
+
+@pytest.fixture(scope="module")
+def garage_vehicles():
+    """Partials of the second generator's garage vehicles with their true surfaces."""
+    from zvec_core.synth._level import make_level
+    from zvec_core.synth.splits import split_scenes
+
+    g = make_level(split_scenes("tune", 1, bays=5)[0].config)
+    return [(g.cloud.xyz[g.label == v["id"]], g.surfaces[v["id"]]) for v in g.vehicles
+            if v["n_points"] >= 300]
+
+
+def test_confidence_ranks_generated_points_by_their_true_error(garage_vehicles):
+    """Per vehicle, the generated points' confidence against their distance to the true
+    surface: rank-correlated (Spearman), and the confident half is the more precise."""
+    from scipy.spatial import cKDTree
+    from scipy.stats import spearmanr
+
+    from zvec_core.normalize import normalize
+
+    rhos, top, bottom = [], [], []
+    for pts, truth in garage_vehicles:
+        can, t = normalize(pts)
+        done = get_completer().complete(can, ground=t.ground_height(pts, np.array([0.0, 0.0, 1.0]), 0.0))
+        assert (done.confidence[~done.generated] == 1).all()
+        conf = done.confidence[done.generated]
+        assert ((conf >= 0) & (conf < 1)).all()
+        err, _ = cKDTree(truth).query(t.inverse(done.points[done.generated]))
+        rhos.append(spearmanr(conf, -err).statistic)
+        high = conf >= np.median(conf)
+        top.append(np.mean(err[high] <= 0.05))
+        bottom.append(np.mean(err[~high] <= 0.05))
+    print(f"\nSpearman(confidence, -error): median {np.median(rhos):.2f}; precision@5cm "
+          f"confident half {np.mean(top):.2f}, other half {np.mean(bottom):.2f}")
+    assert len(rhos) >= 5 and np.median(rhos) > 0.3
+    assert np.mean(top) > np.mean(bottom) + 0.15
+
+
+def test_a_view_cut_off_at_one_end_is_extended_there(garage_vehicles):
+    """A whole vehicle's view with its last quarter cut away (a neighbour, a pillar) passes
+    both ends' tests for an end face; its length for its width gives it away, and the body
+    is extended at the cut end, not the other."""
+    from zvec_core.normalize import normalize
+
+    done_any = 0
+    for pts, _ in garage_vehicles:
+        can, t = normalize(pts)
+        ground = t.ground_height(pts, np.array([0.0, 0.0, 1.0]), 0.0)
+        whole = get_completer().complete(can, ground=ground)
+        if whole.info["ends_seen"] != [True, True]:
+            continue
+        cut = can[can[:, 0] < can[:, 0].min() + 0.72 * np.ptp(can[:, 0])]  # the +x end cut away
+        done = get_completer().complete(cut, ground=ground)
+        if done.info["cut_off_end"] is None:
+            continue
+        done_any += 1
+        assert done.info["cut_off_end"] == 1
+        gen = done.points[done.generated]
+        grown = gen[:, 0].max() - cut[:, 0].max(), cut[:, 0].min() - gen[:, 0].min()
+        assert grown[0] > 0.1 and grown[0] > 2 * grown[1], grown  # (the fit may move a seen end a little)
+    assert done_any >= 1
+
+
+def test_min_confidence_drops_only_the_less_trusted_points(side_view):
+    from zvec_core.config import CompleteConfig, PriorConfig
+
+    _, canonical, _ = side_view
+    every = get_completer(CompleteConfig()).complete(canonical)
+    some = get_completer(CompleteConfig(prior=PriorConfig(min_confidence=0.2))).complete(canonical)
+    keep = every.confidence >= 0.2
+    assert 0 < some.n_generated < every.n_generated
+    np.testing.assert_array_equal(some.points, every.points[keep | ~every.generated])
+    assert (some.confidence[some.generated] >= 0.2).all()

@@ -31,6 +31,17 @@ class Completion:
     generated: np.ndarray  # (M,) bool
     info: dict
     rule: np.ndarray | None = None  # (M,) uint8, RULE_*: which rule made each point
+    # (M,) float32 in [0, 1]: 1 for observed points; for generated ones how far the
+    # evidence is and which rule made them (an estimate of the chance to be within 5 cm)
+    confidence: np.ndarray | None = None
+
+    def __post_init__(self):
+        m = len(self.points)
+        if self.rule is None:
+            self.rule = np.where(self.generated, RULE_BODY, RULE_OBSERVED).astype(np.uint8)
+        if self.confidence is None:
+            self.confidence = np.where(self.generated, 0.0, 1.0).astype(np.float32)
+        assert len(self.generated) == len(self.rule) == len(self.confidence) == m
 
     @property
     def n_generated(self) -> int:

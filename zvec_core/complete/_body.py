@@ -39,6 +39,10 @@ WHEEL_RADIUS = 0.21  # wheel radius / height
 WHEEL_WIDTH = 0.24  # tyre width / half-width
 HEIGHT_PER_WIDTH = 0.86  # height / width (0.8 sedan … 0.97 van)
 LENGTH_PER_WIDTH = 2.55  # length / width of a typical car (2.4 hatchback … 2.85 pickup)
+# shorter than this for its width, a view is of part of a vehicle: city cars are 2.1–2.3
+# (Fiat 500 3.57 / 1.63 m, VW up! 3.60 / 1.64 m; only two-seaters such as the Smart
+# fortwo, 2.69 / 1.66 m, are shorter); the 20 real Waymo partials' observed extents 2.1–2.6
+MIN_LENGTH_PER_WIDTH = 2.0
 END_ZONE = 0.7  # |2u − 1| beyond which the ends taper and the underside rises
 SECTION_OFFSETS = (-0.02, 0.0, 0.02)  # neighbouring sections a distance looks into (Δx)
 # weight of the roof line's first differences (× √points): 0.05 flattened a van's steep
@@ -364,6 +368,23 @@ def _arc_centre(x: np.ndarray, y: np.ndarray, lo: float, hi: float, r: float, gr
     return float(grid[int(np.argmin(np.minimum(np.abs(d - r), 0.2 * r).sum(axis=1)))])
 
 
+def cut_end(points: np.ndarray, ground: float, height: float, depth: float = 0.03) -> int:
+    """Of a view too short to be a whole vehicle, the end where it was cut off (−1 or +1):
+    the one whose extreme slice stands as high as the slice behind it. A real end drops
+    towards its bumper (bonnet, boot, the rounding of an upright tail); a view cut off by an
+    obstacle ends in a section as tall as the one before it."""
+    x = points[:, 0]
+    ratio = {}
+    for end in (-1, 1):
+        t = (x.max() - x) if end > 0 else (x - x.min())
+        last, inner = points[t < depth, 1], points[(t >= depth) & (t < 3 * depth), 1]
+        if len(last) < 5 or len(inner) < 5:
+            ratio[end] = 0.0
+            continue
+        ratio[end] = (np.percentile(last, 95) - ground) / max(np.percentile(inner, 95) - ground, 1e-9 * height)
+    return 1 if ratio[1] >= ratio[-1] else -1
+
+
 def end_seen(points: np.ndarray, ground: float, height: float, end: int, depth: float = 0.03) -> bool:
     """Whether an end face was observed: its extreme slice holds a share of the points,
     reaches down to bumper height and spans a fifth of the height (bumper to bonnet; a
@@ -408,6 +429,15 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
         half = max(half, 0.25 * ((x_hi - x_lo) / LENGTH_PER_WIDTH + height / HEIGHT_PER_WIDTH))
     # unseen ends: extend to the length the far wheel gives, else a typical one for the width
     seen = {e: end_seen(points, ground, height, e) for e in (-1, 1)}
+    truncated = None
+    zs = points[above, 2] if above.any() else points[:, 2]
+    seen_width = float(np.ptp(np.percentile(zs, [0.5, 99.5])))  # about a lower bound of the width
+    if seen[-1] and seen[1] and x_hi - x_lo < MIN_LENGTH_PER_WIDTH * seen_width:
+        # both ends look seen, but no car is this short for its (measured) width: the view
+        # was cut off at one end (a neighbour, a pillar) and the section there, standing
+        # full height to the last slice, passed for an end face
+        truncated = cut_end(points, ground, height)
+        seen[truncated] = False
     length = max(x_hi - x_lo, 2 * half * LENGTH_PER_WIDTH)
     length_from = "width"  # of an end never seen
     if seen[-1] != seen[1]:  # one end seen: the far wheel, when it shows, gives the length
@@ -502,7 +532,8 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     return fitted, {"body_residual_median": float(np.median(d)), "ends_seen": [seen[-1], seen[1]],
                     "fit_evaluations": int(res.nfev), "exponent": fitted.exponent,
                     "tumblehome": fitted.tumblehome, "half_width": fitted.half,
-                    "length": fitted.length, "length_from": length_from}
+                    "length": fitted.length, "length_from": length_from,
+                    "cut_off_end": truncated}
 
 
 class _Objective:

@@ -143,6 +143,24 @@ def end_face_plane(points: np.ndarray, *, depth: float = 0.004, min_points: int 
     return z0
 
 
+# confidence of a generated point: (share within 5 cm of the true surface next to the
+# evidence, distance in canonical units at which that share falls by e), per rule. From the
+# tune split's 158 garage vehicles (generated points against the true surface, binned by
+# distance to the nearest observed point): body samples 0.95 within 5 cm of the evidence,
+# 0.54 at 10–20 cm, 0.32 at 30–50 cm, 0.13 at 0.8–1.2 m; mirrored points about 0.7 of that
+_CONFIDENCE = {RULE_BODY: (0.95, 0.075), RULE_MIRROR: (0.7, 0.075)}
+
+
+def point_confidence(distance: np.ndarray, rule: np.ndarray) -> np.ndarray:
+    """Confidence in [0, 1] of generated points from their distance (canonical units) to the
+    nearest observed point and the rule that made them: falls off exponentially."""
+    out = np.zeros(len(distance))
+    for r, (near, reach) in _CONFIDENCE.items():
+        m = rule == r
+        out[m] = near * np.exp(-distance[m] / reach)
+    return out
+
+
 def surface_normals(points: np.ndarray, which: np.ndarray | None = None, k: int = 10,
                     tree: cKDTree | None = None) -> np.ndarray:
     """Unit normals (unsigned) of a sampled surface at ``points[which]`` (all when None):
@@ -269,7 +287,12 @@ class PriorCompleter:
         if len(keep) > cfg.max_points:
             keep = np.sort(np.random.default_rng(cfg.seed).choice(keep, cfg.max_points, replace=False))
         gen, rule = gen[keep], rule[keep]
+        conf = point_confidence(tree.query(gen, k=1)[0] if len(gen) else np.zeros(0), rule)
+        if cfg.min_confidence > 0:
+            trusted = conf >= cfg.min_confidence
+            gen, rule, conf = gen[trusted], rule[trusted], conf[trusted]
         info["seconds"] = time.perf_counter() - t0
         points = np.concatenate([p, gen])
         flags = np.r_[np.zeros(len(p), bool), np.ones(len(gen), bool)]
-        return Completion(points, flags, info, rule=np.r_[np.zeros(len(p), np.uint8), rule])
+        return Completion(points, flags, info, rule=np.r_[np.zeros(len(p), np.uint8), rule],
+                          confidence=np.r_[np.ones(len(p)), conf].astype(np.float32))
