@@ -38,7 +38,7 @@ from zvec_core.io import read_cloud
 from zvec_core.metrics import (chamfer_l1_genpc, fscore, kl_occupancy, no_reference_metrics,
                                reference_metrics, uniform_resample)
 from zvec_core.normalize import normalize
-from zvec_core.robustness import robustness
+from zvec_core.robustness import kl_noise_floor, robustness
 from zvec_core.synth import GarageConfig, make_garage, make_partial_vehicle
 
 from ._util import markdown_table
@@ -126,16 +126,7 @@ def robustness_table(clouds, frame: NormalizeConfig | None = None) -> str:
 
 
 def noise_floor(clouds, frame: NormalizeConfig | None = None, seed: int = 0) -> float:
-    """KL between two disjoint random halves of the same raw (canonical) input, each resampled to
-    16 384 even points as the completions are: what the protocol reads for identical shapes."""
-    rng = np.random.default_rng(seed)
-    kls = []
-    for pts in clouds:
-        can, _ = normalize(pts, frame)
-        order = rng.permutation(len(can))
-        half = len(can) // 2
-        kls.append(kl_occupancy(uniform_resample(can[order[:half]]), uniform_resample(can[order[half:]])))
-    return float(np.mean(kls))
+    return kl_noise_floor(clouds, frame, seed)
 
 
 def garage_vehicles(k: int = 8) -> tuple[list[np.ndarray], list[np.ndarray], tuple]:

@@ -11,6 +11,9 @@
    family: CD-L1 of the completion ÷ CD-L1 of the scan (GenPC's CD-L1), F@5 cm, and the
    precision of the *generated* points (share within 5 cm of the true surface).
 3. The real-scan hole-filling table (``benchmarks/holes.py``).
+4. Robustness as accuracy (paper Table 3's inputs): garage vehicles of one standard scene
+   per split, downsampled to 50/25/10/5/1 % and completed (floor given), F@5 cm and CD-L1
+   against the true surface; the paper's KL rows beside them with the protocol's noise floor.
 
 The report split is never used to choose a parameter. ``--quick``: one scene per family,
 fewer bays and vehicles, five real scans (a few minutes).
@@ -30,6 +33,7 @@ from zvec_core.config import FilterConfig, SegmentConfig
 from zvec_core.instances import lift_and_filter
 from zvec_core.metrics import chamfer_l1_genpc, fscore, instance_scores
 from zvec_core.normalize import normalize
+from zvec_core.robustness import kl_noise_floor, robustness
 from zvec_core.preprocess import preprocess
 from zvec_core.segment import get_segmenter
 from zvec_core.synth._level import make_level
@@ -66,6 +70,23 @@ def complete_vehicles(g, limit: int | None, min_points: int = 300) -> list[dict]
                     "gen_precision": fscore(gen, truth, TAU)["precision"] if len(gen) else float("nan"),
                     "seen": v["seen_fraction"], "length": v["length"]})
     return out
+
+
+def robustness_rows(split: str, bays: int, min_points: int = 2000) -> tuple[list, float, int]:
+    """(table rows, KL noise floor, vehicles) of the robustness protocol scored against the
+    truth on the garage vehicles of ``split``'s first standard scene."""
+    scene = next(s for s in split_scenes(split, 1, bays=bays) if s.family == "standard")
+    g = make_level(scene.config)
+    vs = [v for v in g.vehicles if v["n_points"] >= min_points]
+    clouds = [g.cloud.xyz[g.label == v["id"]] for v in vs]
+    floor = (np.array([0.0, 0.0, 1.0]), 0.0)  # the level's floor is z = 0
+    res = robustness(get_completer(), clouds, floors=[floor] * len(clouds),
+                     truths=[g.surfaces[v["id"]] for v in vs], tau=TAU)
+    rows = [["100 %", "—", "—", "—", f"{res['full']['f_score']:.3f}", f"{res['full']['cd_l1']:.4f}"]]
+    rows += [[f"{100 * r:g} %", f"{v['vs_raw_down']:.3f}", f"{v['vs_raw_full']:.3f}",
+              f"{v['vs_completed_full']:.3f}", f"{v['f_score']:.3f}", f"{v['cd_l1']:.4f}"]
+             for r, v in res.items() if r != "full"]
+    return rows, kl_noise_floor(clouds), len(clouds)
 
 
 def main() -> None:
@@ -119,6 +140,13 @@ def main() -> None:
         rows.append(row)
     print(markdown_table(["body family", "tune CD-L1 ratio", "tune F@5cm", "tune generated P@5cm", "tune n",
                           "report CD-L1 ratio", "report F@5cm", "report generated P@5cm", "report n"], rows))
+    print("\n### Robustness as accuracy: completion of downsampled garage vehicles against the truth\n")
+    for split in ("tune", "report"):
+        rows, floor, n = robustness_rows(split, bays)
+        print(f"{split}: {n} vehicles (≥ 2 000 points) of the first standard scene, floor given; "
+              f"means; KL protocol noise floor (two disjoint halves of each scan) {floor:.3f}\n")
+        print(markdown_table(["retained", "KL vs raw (down)", "KL vs raw (full)", "KL vs completed (full)",
+                              "F@5cm vs truth", "CD-L1 vs truth (m)"], rows) + "\n")
     print("\n### Real scans: hole filling (benchmarks/holes.py)\n")
     if holes.DATA.is_dir():
         res = holes.run(limit=5 if args.quick else None)

@@ -766,33 +766,55 @@ def robustness_cmd(
         None, help="Height of the floor under the vehicles on the up axis, in the files' (world) "
         "coordinates, e.g. for vehicles cut from one scan. Every completion then keeps to it, as in "
         "the pipeline; estimated from each input's points when left out."),
+    truth: Optional[list[Path]] = typer.Option(
+        None, "--truth", help="A true (complete) surface of each input, in the same order and frame "
+        "(repeat the option): each completion is then scored against it, F-score at --tau and CD-L1."),
+    tau: float = typer.Option(0.05, help="F-score threshold in the files' units (metres for scans)."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """Paper Table 3: downsample inputs to 50/25/10/5/1 %, complete, report KL divergences
-    of completed(down) vs raw(down), raw(full) and completed(full)."""
+    of completed(down) vs raw(down), raw(full) and completed(full), with the protocol's noise
+    floor (two disjoint halves of each input); with --truth, also the accuracy of every
+    completion against the true surface (KL measures agreement, not accuracy).
+
+    Example: zvec robustness car.ply --truth car_surface.ply --up z"""
     from .complete import get_completer
     from .config import CompleteConfig, NormalizeConfig, load_config
     from .io import read_cloud
-    from .robustness import robustness
+    from .robustness import kl_noise_floor, robustness
 
     _check_up(up)
+    if truth and len(truth) != len(inputs):
+        raise ConfigError(f"--truth given {len(truth)} times for {len(inputs)} inputs: one per input, in order")
     impl = get_completer(load_config(CompleteConfig, {"backend": completer}))
     read = [read_cloud(p) for p in inputs]
     clouds = [c.xyz for c in read]
+    # a truth file in the inputs' frame: the same origin as its input (local coordinates)
+    truths = [read_cloud(p).world - c.origin for p, c in zip(truth, read)] if truth else None
     floors = None if ground is None else [_floor_plane(c, up, ground) for c in read]
+    frame = NormalizeConfig(input_frame=f"{up}_up")
     with console.status(f"[bold]completing {len(clouds)} inputs at 5 sparsity levels…", spinner="dots"):
-        res = robustness(impl, clouds, seed=seed, normalize_config=NormalizeConfig(input_frame=f"{up}_up"),
-                         floors=floors)
+        res = robustness(impl, clouds, seed=seed, normalize_config=frame, floors=floors, truths=truths, tau=tau)
+        floor = kl_noise_floor(clouds, frame, seed)
     if as_json:
-        typer.echo(json.dumps({str(k): v for k, v in res.items()}, indent=1))
+        typer.echo(json.dumps({**{str(k): v for k, v in res.items()}, "kl_noise_floor": floor}, indent=1))
         return
-    t = Table(title=f"KL divergence under downsampling ({impl.name}, {len(clouds)} inputs; ↓)", title_justify="left")
-    for col in ("retained", "completed vs raw (down)", "completed vs raw (full)", "completed vs completed (full)"):
+    t = Table(title=f"Completion under downsampling ({impl.name}, {len(clouds)} inputs; KL ↓)", title_justify="left")
+    for col in ("retained", "KL vs raw (down)", "KL vs raw (full)", "KL vs completed (full)"):
         t.add_column(col, justify="right")
+    if truths:
+        t.add_column(f"F@{tau:g} vs truth ↑", justify="right")
+        t.add_column("CD-L1 vs truth ↓", justify="right")
+        t.add_row("100 %", "—", "—", "—", f"{res['full']['f_score']:.3f}", f"{res['full']['cd_l1']:.4f}")
     for r, row in res.items():
-        t.add_row(f"{100 * r:g} %", f"{row['vs_raw_down']:.4f}", f"{row['vs_raw_full']:.4f}",
-                  f"{row['vs_completed_full']:.4f}")
+        if r == "full":
+            continue
+        cells = [f"{100 * r:g} %", f"{row['vs_raw_down']:.4f}", f"{row['vs_raw_full']:.4f}",
+                 f"{row['vs_completed_full']:.4f}"]
+        t.add_row(*cells, *((f"{row['f_score']:.3f}", f"{row['cd_l1']:.4f}") if truths else ()))
     console.print(t)
+    console.print(f"KL noise floor of the protocol (two disjoint random halves of each input, "
+                  f"resampled alike): {floor:.4f}")
 
 
 def _check_up(up: str) -> None:

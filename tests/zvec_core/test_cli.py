@@ -201,11 +201,22 @@ def test_complete_and_robustness_commands(tmp_path, capsys):
     assert g.world[g.attributes["completed"] == 1, 2].min() > 100.0 - 0.02
     code, stdout, _ = run_main(["robustness", str(src), "--json"], capsys)
     res = json.loads(stdout)
-    assert set(res) == {"0.5", "0.25", "0.1", "0.05", "0.01"}
+    floor = res.pop("kl_noise_floor")
+    assert set(res) == {"0.5", "0.25", "0.1", "0.05", "0.01"} and floor > 0
     assert all(v["vs_raw_full"] >= 0 for v in res.values())
     # the floor given in world coordinates, as for zvec complete
     code, stdout, _ = run_main(["robustness", str(src), "--ground", "100", "--json"], capsys)
-    assert code == 0 and set(json.loads(stdout)) == set(res)
+    assert code == 0 and set(json.loads(stdout)) == set(res) | {"kl_noise_floor"}
+    # against the true surface (a file in the same world frame): accuracy per ratio
+    truth = write_cloud(tmp_path / "truth.ply", PointCloud.from_world(pv.surface + [537000.0, 4813000.0, 100.0]))
+    code, stdout, _ = run_main(["robustness", str(src), "--truth", str(truth), "--json"], capsys)
+    acc = json.loads(stdout)
+    assert code == 0 and 0.5 < acc["full"]["f_score"] <= 1 and acc["full"]["cd_l1"] < 0.1
+    assert all(0 < acc[r]["f_score"] <= 1 for r in ("0.5", "0.01"))
+    code, stdout, _ = run_main(["robustness", str(src), "--truth", str(truth)], capsys)
+    assert code == 0 and "truth" in stdout and "KL noise floor" in stdout
+    code, _, err = run_main(["robustness", str(src), "--truth", str(truth), "--truth", str(truth)], capsys)
+    assert code == 2 and "--truth given 2 times for 1 inputs" in err
 
 
 def test_info_shows_crs_records_and_array_dimensions(tmp_path, capsys):
