@@ -190,7 +190,7 @@ def _write_vehicle(store: ArtifactStore, out_p: Path, scan: PointCloud, inst: di
                            meta={k: scan.meta[k] for k in ("crs",) if k in scan.meta})
     write_cloud(out_p / base / "completed.ply", completed)
     picture = Path("figures") / f"vehicle_{inst['id']}.png"
-    save_vehicle(out_p / picture, done.xyz, done.attributes["generated"].astype(bool))
+    save_vehicle(out_p / picture, done.xyz, gen, confidence)
     doc["files"].update(completed=(base / "completed.ply").as_posix(),
                         canonical_completed=(base / "canonical_completed.ply").as_posix(),
                         picture=picture.as_posix())

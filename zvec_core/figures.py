@@ -76,22 +76,36 @@ def save_bev_instances(path: str | os.PathLike, bev: BEVImage, instances) -> Non
     _write_png(path, instances_picture(bev, instances))
 
 
-def vehicle_picture(canonical: np.ndarray, generated: np.ndarray, size: int = 240) -> np.ndarray:
+# generated points: from pale (confidence 0) to deep orange (confidence 1)
+_GEN_LOW, _GEN_HIGH = np.array([250, 222, 190]), np.array([215, 85, 0])
+
+
+def vehicle_picture(canonical: np.ndarray, generated: np.ndarray, size: int = 240,
+                    confidence: np.ndarray | None = None) -> np.ndarray:
     """Side (x–y) and top (x–z) views of a canonical vehicle: measured points green,
-    generated points orange (RGB uint8, two panels side by side)."""
+    generated points orange — shaded from pale to deep by their ``confidence`` when given
+    (the most confident drawn last, on top) — (RGB uint8, two panels side by side)."""
+    generated = np.asarray(generated, bool)
+    conf = np.ones(len(canonical)) if confidence is None else np.clip(np.asarray(confidence, float), 0, 1)
+    gen = np.flatnonzero(generated)
+    gen = gen[np.argsort(conf[gen], kind="stable")]
+    colours = np.zeros((len(canonical), 3), np.uint8)
+    colours[gen] = np.rint(_GEN_LOW + (_GEN_HIGH - _GEN_LOW) * conf[gen, None]).astype(np.uint8)
+    colours[~generated] = (20, 150, 60)
+    order = np.r_[gen, np.flatnonzero(~generated)]  # measured points over generated ones
     panels = []
     for a, b in ((0, 1), (0, 2)):
         img = np.full((size // 2, size, 3), 255, np.uint8)
-        for mask, colour in ((generated, (230, 120, 20)), (~generated, (20, 150, 60))):
-            p = canonical[mask]
-            u = ((p[:, a] + 0.55) / 1.1 * (size - 1)).astype(int)
-            v = ((0.5 - p[:, b] / 1.1) * (size // 2 - 1)).astype(int)
-            ok = (u >= 0) & (u < size) & (v >= 0) & (v < size // 2)
-            img[v[ok], u[ok]] = colour
+        p = canonical[order]
+        u = ((p[:, a] + 0.55) / 1.1 * (size - 1)).astype(int)
+        v = ((0.5 - p[:, b] / 1.1) * (size // 2 - 1)).astype(int)
+        ok = (u >= 0) & (u < size) & (v >= 0) & (v < size // 2)
+        img[v[ok], u[ok]] = colours[order[ok]]  # later rows win where pixels repeat
         panels.append(img)
     sep = np.full((size // 2, 4, 3), 200, np.uint8)
     return np.concatenate([panels[0], sep, panels[1]], axis=1)
 
 
-def save_vehicle(path: str | os.PathLike, canonical: np.ndarray, generated: np.ndarray) -> None:
-    _write_png(path, vehicle_picture(canonical, generated))
+def save_vehicle(path: str | os.PathLike, canonical: np.ndarray, generated: np.ndarray,
+                 confidence: np.ndarray | None = None) -> None:
+    _write_png(path, vehicle_picture(canonical, generated, confidence=confidence))

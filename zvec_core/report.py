@@ -51,7 +51,7 @@ Scene: <a href="{html.escape(manifest['files']['scene'])}">{html.escape(manifest
 <img src="figures/bev.png" alt="BEV"><img src="figures/bev_instances.png" alt="instances">
 <h2>Vehicles</h2><table><tr><th>id</th><th>status</th><th>reason</th><th title="how well the instance fits a vehicle's size (0–1)">confidence</th><th>points</th><th>generated</th>
 <th>length m</th><th>width m</th><th>height m</th><th>KL vs partial</th><th>CD-L1 vs partial</th><th>cache</th><th colspan=2>files</th>
-<th>side and top view (green measured, orange generated)</th></tr>
+<th>side and top view (green measured; generated orange, pale to deep by confidence)</th></tr>
 {''.join(rows)}</table>
 <h2>Stages</h2><table><tr><th>stage</th><th>seconds</th></tr>{stages}</table>
 <p>Details: <a href="manifest.json">manifest.json</a></p></body></html>"""

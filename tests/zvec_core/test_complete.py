@@ -235,3 +235,19 @@ def test_min_confidence_drops_only_the_less_trusted_points(side_view):
     assert 0 < some.n_generated < every.n_generated
     np.testing.assert_array_equal(some.points, every.points[keep | ~every.generated])
     assert (some.confidence[some.generated] >= 0.2).all()
+
+
+def test_vehicle_picture_shades_generated_points_by_confidence():
+    from zvec_core.figures import vehicle_picture
+
+    pts = np.array([[-0.3, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, 0.2, 0.1], [0.0, 0.2, 0.1]])
+    gen = np.array([True, True, True, False])  # the last two coincide: measured drawn on top
+    img = vehicle_picture(pts, gen, size=240, confidence=np.array([0.0, 1.0, 1.0, 1.0]))
+
+    def side(p):  # pixel of a point in the side (x–y) panel
+        return int((0.5 - p[1] / 1.1) * 119), int((p[0] + 0.55) / 1.1 * 239)
+
+    low, high, measured = (tuple(img[side(p)]) for p in pts[[0, 1, 3]])
+    assert low == (250, 222, 190) and high == (215, 85, 0) and measured == (20, 150, 60)
+    plain = vehicle_picture(pts, gen, size=240)  # without confidence: all generated deep orange
+    assert tuple(plain[side(pts[0])]) == (215, 85, 0)
