@@ -23,6 +23,12 @@ from rich.table import Table
 
 from .errors import ConfigError, StageError, ZvecError
 
+# Without PREFECT_API_URL the scan flow runs against Prefect's temporary (ephemeral) server,
+# which Prefect gives 20 s to start; on a busy 2-core machine it took longer (the full suite
+# once: `zvec run` ended with exit 1 before its first stage). Set before Prefect is imported
+# (its settings are read then); a user's own setting wins.
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
+
 app = typer.Typer(
     name="zvec",
     help=(

@@ -18,6 +18,8 @@ import hashlib
 import io
 import json
 import os
+import re
+import socket
 import uuid
 from pathlib import Path
 
@@ -27,6 +29,25 @@ from . import interrupt
 from .cloud import PointCloud
 
 RECORD = "_artifact.json"
+# temporary names carry this host and the writing process: ``NAME.tmp-<host>-<pid>-<rand>``,
+# so that a later writer of the artifact can tell one left by a killed process (kill -9 runs
+# no clean-up) from one that a live writer, here or on another machine, is still writing
+_HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:6]
+_TEMP = re.compile(r"\.tmp-([0-9a-f]{6})-(\d+)-[0-9a-f]{8}$")
+
+
+def _temp_name(path: str) -> str:
+    return f"{path}.tmp-{_HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
 
 
 def default_store() -> str:
@@ -64,10 +85,26 @@ class ArtifactStore:
         return f"{self._dir(key)}/{name}"
 
     # ----------------------------------------------------------------- write
+    def _sweep(self, d: str) -> None:
+        """Remove the temporary files in artifact folder ``d`` that a process of this host
+        which no longer runs left there (killed mid-write); others' are left alone."""
+        try:
+            entries = self.fs.ls(d, detail=False)
+        except FileNotFoundError:
+            return
+        for entry in entries:
+            m = _TEMP.search(str(entry))
+            if m and m[1] == _HOST and not _alive(int(m[2])):
+                try:
+                    self.fs.rm(entry)
+                except FileNotFoundError:
+                    pass
+
     def put(self, key: str, files: dict[str, bytes], meta: dict | None = None) -> str:
         """Store ``files`` (name → bytes) as artifact ``key`` atomically; returns ``key``."""
         d = self._dir(key)
         self.fs.makedirs(d, exist_ok=True)
+        self._sweep(d)
         sums = {}
         for name, data in files.items():
             self._atomic(f"{d}/{name}", data)
@@ -81,11 +118,12 @@ class ArtifactStore:
         streamed (a scene of hundreds of MB is never held in memory); returns ``key``."""
         d = self._dir(key)
         self.fs.makedirs(d, exist_ok=True)
+        self._sweep(d)
         sums, names = {}, {}
         for i, (rel, local) in enumerate(sorted(files.items())):
             name = f"f{i:05d}"
             sums[name], names[name] = _file_sha256(local), rel
-            tmp = f"{d}/{name}.tmp-{uuid.uuid4().hex[:8]}"
+            tmp = _temp_name(f"{d}/{name}")
             with interrupt.temporary(tmp, self.fs):
                 self.fs.put_file(str(local), tmp)
                 self.fs.mv(tmp, f"{d}/{name}")
@@ -113,7 +151,7 @@ class ArtifactStore:
         return out
 
     def _atomic(self, path: str, data: bytes) -> None:
-        tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
+        tmp = _temp_name(path)
         with interrupt.temporary(tmp, self.fs):
             with self.fs.open(tmp, "wb") as f:
                 f.write(data)

@@ -71,7 +71,10 @@ def _interrupt(cmd: list[str], env: dict, logs: Path, stage: str, sig: int):
         if f"stage {stage}\n" in text:
             break
         time.sleep(0.01)
-    assert proc.poll() is None, f"the run ended before stage {stage} was seen"
+    if proc.poll() is not None:
+        out, err = proc.communicate()
+        raise AssertionError(f"the run ended (exit {proc.returncode}) before stage {stage} was seen:\n"
+                             f"{out.decode()[-2000:]}\n{err.decode()[-2000:]}")
     t0 = time.perf_counter()
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
@@ -170,6 +173,8 @@ def test_a_run_killed_is_reported_by_the_next_run(world, tmp_path):
     assert [s.type.value for i, s in states.items() if i != killed.id] == ["COMPLETED"]
     assert _outputs(out) == _outputs(world["reference"])
     assert not lock_path(out).exists()
+    # what the killed process was writing is swept by the rerun's writers (issue 20)
+    assert _strays(out, store) == []
 
 
 def test_sigterm_stops_the_temporary_prefect_server(world, tmp_path):

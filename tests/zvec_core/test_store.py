@@ -84,3 +84,29 @@ def test_files_stored_and_copied_back_verbatim(store, tmp_path):
     assert sorted(out) == ["instances/3/partial.ply", "scene.laz"]
     assert (tmp_path / "copy" / "scene.laz").read_bytes() == b"scene" * 1000
     assert (tmp_path / "copy" / "instances" / "3" / "partial.ply").read_bytes() == b"ply data"
+
+
+def test_a_killed_writers_temporary_files_are_swept_by_the_next_writer(store):
+    """kill -9 runs no clean-up: a temporary file stays in the artifact's folder. The next
+    write of that artifact removes it when its process (named in it) is gone; a live
+    writer's (this process's) and another host's are left alone."""
+    import subprocess
+    import sys
+
+    from zvec_core.store import _HOST, _temp_name
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    dead_pid = int(dead.stdout)
+    key = "ab" + "0" * 62
+    d = f"{store.root}/{key[:2]}/{key}"
+    store.fs.makedirs(d, exist_ok=True)
+    other_host = "f" * 6 if _HOST != "f" * 6 else "e" * 6
+    killed = f"{d}/cloud.parquet.tmp-{_HOST}-{dead_pid}-0123abcd"
+    live = _temp_name(f"{d}/cloud.parquet")
+    elsewhere = f"{d}/cloud.parquet.tmp-{other_host}-{dead_pid}-0123abcd"
+    for p in (killed, live, elsewhere):
+        store.fs.pipe(p, b"half")
+    store.put(key, {"cloud.parquet": b"whole"})
+    assert not store.fs.exists(killed) and store.fs.exists(live) and store.fs.exists(elsewhere)
+    assert store.verify(key) and store.get_bytes(key, "cloud.parquet") == b"whole"
