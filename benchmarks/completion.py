@@ -116,17 +116,13 @@ def waymo(folder: Path) -> tuple[str, list[np.ndarray]]:
 
 def robustness_table(clouds, frame: NormalizeConfig | None = None) -> str:
     res = robustness(get_completer(), clouds, normalize_config=frame)
-    floor = noise_floor(clouds, frame)
+    floor = kl_noise_floor(clouds, frame)
     return (markdown_table(["retained", "completed vs raw (down)", "completed vs raw (full)",
                             "completed vs completed (full)"],
                            [[f"{100 * r:g} %", round(v["vs_raw_down"], 4), round(v["vs_raw_full"], 4),
                              round(v["vs_completed_full"], 4)] for r, v in res.items()])
             + f"\n\nnoise floor of the protocol: two disjoint random halves of each raw input, "
               f"resampled like the completions, KL {floor:.3f} (mean)")
-
-
-def noise_floor(clouds, frame: NormalizeConfig | None = None, seed: int = 0) -> float:
-    return kl_noise_floor(clouds, frame, seed)
 
 
 def garage_vehicles(k: int = 8) -> tuple[list[np.ndarray], list[np.ndarray], tuple]:

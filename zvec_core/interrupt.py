@@ -210,18 +210,21 @@ def stop_children() -> None:
             os.kill(pid, signal.SIGTERM)
     deadline = time.monotonic() + CHILD_GRACE_SECONDS
     while kids and time.monotonic() < deadline:
-        kids = [p for p in kids if _alive(p)]
+        kids = [p for p in kids if alive(p)]
         time.sleep(0.02)
     for pid in kids:
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.kill(pid, signal.SIGKILL)
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` of this host still runs (an exited, unreaped zombie does not)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
+    except PermissionError:  # another user's live process
+        return True
     try:  # a zombie (exited, not yet reaped) is gone for our purpose
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
     except (OSError, IndexError):

@@ -53,6 +53,12 @@ def _parse(text: str) -> Holder | None:
     return Holder(int(lines[0]) if lines[0].isdigit() else None, lines[1] if len(lines) > 1 else None)
 
 
+def _pid(data: bytes) -> int | None:
+    """The holder's PID in a lock file's bytes, None when it names none."""
+    found = _parse(data.decode("ascii", "replace"))
+    return None if found is None else found.pid
+
+
 def holder(out: str | os.PathLike) -> int | None:
     """PID of the run that holds OUT's lock, or None when it is free (nothing is written)."""
     path = lock_path(out)
@@ -64,8 +70,8 @@ def holder(out: str | os.PathLike) -> int | None:
         try:
             fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
         except BlockingIOError:
-            found = _parse(os.read(fd, 200).decode("ascii", "replace"))
-            return found.pid if found and found.pid is not None else -1
+            pid = _pid(os.read(fd, 200))
+            return -1 if pid is None else pid
         fcntl.flock(fd, fcntl.LOCK_UN)
         return None
     finally:
@@ -81,11 +87,9 @@ def _open_locked(path: Path, out) -> int:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            text = os.read(fd, 200).decode("ascii", "replace")
+            pid = _pid(os.read(fd, 200))
             os.close(fd)
-            found = _parse(text)
-            pid = found.pid if found and found.pid is not None else "?"
-            raise FileAccessError(f"in use by another run (pid {pid}); wait for it or choose "
+            raise FileAccessError(f"in use by another run (pid {pid or '?'}); wait for it or choose "
                                   "another --out", out) from None
         try:
             same = os.fstat(fd).st_ino == os.stat(path).st_ino

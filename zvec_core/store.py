@@ -40,16 +40,6 @@ def _temp_name(path: str) -> str:
     return f"{path}.tmp-{_HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's live process
-        return True
-    return True
-
-
 def default_store() -> str:
     """``$ZVEC_STORE``, else the per-user cache folder ``~/.cache/zvec/store``."""
     return os.environ.get("ZVEC_STORE") or str(
@@ -94,17 +84,22 @@ class ArtifactStore:
             return
         for entry in entries:
             m = _TEMP.search(str(entry))
-            if m and m[1] == _HOST and not _alive(int(m[2])):
+            if m and m[1] == _HOST and not interrupt.alive(int(m[2])):
                 try:
                     self.fs.rm(entry)
                 except FileNotFoundError:
                     pass
 
-    def put(self, key: str, files: dict[str, bytes], meta: dict | None = None) -> str:
-        """Store ``files`` (name → bytes) as artifact ``key`` atomically; returns ``key``."""
+    def _folder(self, key: str) -> str:
+        """Artifact ``key``'s folder, made, and swept of a killed writer's temporaries."""
         d = self._dir(key)
         self.fs.makedirs(d, exist_ok=True)
         self._sweep(d)
+        return d
+
+    def put(self, key: str, files: dict[str, bytes], meta: dict | None = None) -> str:
+        """Store ``files`` (name → bytes) as artifact ``key`` atomically; returns ``key``."""
+        d = self._folder(key)
         sums = {}
         for name, data in files.items():
             self._atomic(f"{d}/{name}", data)
@@ -116,9 +111,7 @@ class ArtifactStore:
     def put_files(self, key: str, files: dict[str, str | os.PathLike], meta: dict | None = None) -> str:
         """Store local files (relative name → path, names may hold "/") as artifact ``key``,
         streamed (a scene of hundreds of MB is never held in memory); returns ``key``."""
-        d = self._dir(key)
-        self.fs.makedirs(d, exist_ok=True)
-        self._sweep(d)
+        d = self._folder(key)
         sums, names = {}, {}
         for i, (rel, local) in enumerate(sorted(files.items())):
             name = f"f{i:05d}"
