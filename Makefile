@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.zvec-installed
 EXTRAS := dev,sam3,genpc
 DEMO   := demo_out
 
-.PHONY: setup sysdeps test demo clean deploy
+.PHONY: setup sysdeps test demo clean deploy mutation
 
 setup: $(STAMP)
 
@@ -28,6 +28,10 @@ $(STAMP): pyproject.toml constraints.txt | sysdeps
 
 test: setup
 	$(BIN)/python -m pytest
+
+# Mutation scores of the modules that carry the data contracts (slow: ~1 h here; not in CI).
+mutation: setup
+	$(BIN)/python -m benchmarks.mutation
 
 # Synthesises the sample garage, runs the scan flow on it, scores it; open demo_out/run/report.html.
 demo: setup

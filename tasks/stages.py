@@ -11,13 +11,16 @@ of any task whose artifact is missing or fails its checksum (:func:`fresh`).
 
 from __future__ import annotations
 
+import ast
 import hashlib
+import importlib
 import time
 from pathlib import Path
 
 import numpy as np
 from prefect import task
 
+import zvec_core
 from zvec_core import complete as complete_mod
 from zvec_core import instances as instances_mod
 from zvec_core import normalize as normalize_mod
@@ -25,6 +28,15 @@ from zvec_core import preprocess as preprocess_mod
 from zvec_core.store import ArtifactStore, array_bytes, artifact_key, json_bytes
 
 _VERSIONS: dict[str, str] = {}
+
+# the zvec_core modules each stage's task calls into; what they import (at module level or
+# inside a function, within zvec_core) is found by :func:`_stage_modules`
+_STAGE_ROOTS = {
+    "preprocess": ("zvec_core.preprocess",),
+    "segment": ("zvec_core.segment", "zvec_core.instances", "zvec_core.bev", "zvec_core.figures"),
+    "normalize": ("zvec_core.normalize", "zvec_core.preprocess"),  # its record gives the floor
+    "complete": ("zvec_core.complete",),
+}
 
 
 def code_version(*modules) -> str:
@@ -38,23 +50,42 @@ def code_version(*modules) -> str:
     return _VERSIONS[names]
 
 
+def _module_file(name: str) -> Path | None:
+    """The source file of zvec_core module ``name`` (None if it is not one, e.g. a class)."""
+    base = Path(zvec_core.__file__).parent.joinpath(*name.split(".")[1:])
+    return next((p for p in (base.with_suffix(".py"), base / "__init__.py") if p.is_file()), None)
+
+
+def _zvec_imports(name: str) -> set[str]:
+    """zvec_core modules that module ``name``'s source imports anywhere (and their packages)."""
+    path = _module_file(name)
+    package = name if path and path.name == "__init__.py" else name.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parent = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                base = f"{parent}.{base}" if base else parent
+            found.add(base)
+            found.update(f"{base}.{a.name}" for a in node.names)  # ``from pkg import module``
+    mods = {m for m in found if m.split(".")[0] == "zvec_core" and _module_file(m)}
+    return mods | {m.rsplit(".", i)[0] for m in mods for i in range(1, m.count(".") + 1)}
+
+
 def _stage_modules(stage: str) -> tuple:
-    """The zvec_core modules whose code a stage's artifacts depend on."""
-    if stage == "preprocess":
-        return (preprocess_mod,)
-    if stage == "segment":
-        from zvec_core import bev
-        from zvec_core.segment import _classical, _sam3
-
-        return (instances_mod, bev, _classical, _sam3)
-    if stage == "normalize":
-        return (normalize_mod,)
-    if stage == "complete":
-        from zvec_core import geometry
-        from zvec_core.complete import _body, _prior
-
-        return (complete_mod, _prior, _body, geometry)
-    return ()
+    """The zvec_core modules whose code a stage's artifacts depend on: its roots and all
+    they import, transitively (a module imported inside a function included), with the
+    packages above them (their ``__init__`` runs too)."""
+    todo, seen = list(_STAGE_ROOTS.get(stage, ())), set()
+    while todo:
+        name = todo.pop()
+        if name not in seen:
+            seen.add(name)
+            todo += _zvec_imports(name) - seen
+    return tuple(importlib.import_module(n) for n in sorted(seen))
 
 
 def stage_key(stage: str, config: dict | None, *inputs: str) -> str:

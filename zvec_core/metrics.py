@@ -141,14 +141,13 @@ def sinkhorn(generated: np.ndarray, reference: np.ndarray, *, n: int = 1024, reg
     cost = cdist(a, b)
     w = np.full(len(a), 1.0 / len(a))
     # plain Sinkhorn is ~70× faster than POT's log-domain solver here and agrees with it
-    # while cost/reg stays far from float64 underflow; fall back to the stabilised one if not
-    plan = ot.sinkhorn(w, w, cost, reg, method="sinkhorn", numItermax=1000, stopThr=1e-7,
-                       warn=False)
-    value = float(np.sum(plan * cost))
-    if not np.isfinite(value) or plan.sum() < 0.99:
-        plan = ot.sinkhorn(w, w, cost, reg, method="sinkhorn_stabilized", numItermax=1000,
-                           stopThr=1e-7, warn=False)
+    # while cost/reg stays far from float64 underflow; if not, the stabilised solver, and if
+    # that fails too (cost/reg ~1e4 makes both NaN), the log-domain one
+    for method in ("sinkhorn", "sinkhorn_stabilized", "sinkhorn_log"):
+        plan = ot.sinkhorn(w, w, cost, reg, method=method, numItermax=1000, stopThr=1e-7, warn=False)
         value = float(np.sum(plan * cost))
+        if np.isfinite(value) and plan.sum() >= 0.99:
+            break
     return value
 
 

@@ -10,16 +10,13 @@ and entry points like a user's would. Everything started is stopped, also on fai
 from __future__ import annotations
 
 import json
-import sys
 import time
-from pathlib import Path
 
 import pytest
 
 from flows.local_prefect import LocalPrefect
+from tests.contract import check_run
 
-ROOT = Path(__file__).resolve().parents[2]
-CHECK_RUN = ROOT.parent / "shared" / "tools" / "check_run.py"
 
 README_SETUP = [  # the README's "Deployments" commands (`make deploy` runs these four)
     ("prefect", "work-pool", "create", "cpu", "--type", "process"),
@@ -69,9 +66,7 @@ def test_deployment_run_on_real_workers(prefect, tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["summary"]["completed"] >= 5 and manifest["summary"]["failed"] == 0
     assert manifest["stages"]["complete"]["fanout"] == "gpu-pool"
-    if CHECK_RUN.is_file():
-        check = prefect.cli(sys.executable, str(CHECK_RUN), str(out))
-        assert check.returncode == 0 and " 0 problem(s)" in check.stdout, check.stdout
+    check_run(out)
     with SyncPrefectClient(prefect.env["PREFECT_API_URL"]) as client:
         runs = client.read_flow_runs()
         scan_runs = [r for r in runs if r.parameters.get("scan") == str(scan)]

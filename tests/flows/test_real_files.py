@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.contract import check_run
 from tests.las_corpus import make_corpus
 
 ROOT = Path(__file__).resolve().parents[2]
-CHECK_RUN = ROOT.parent / "shared" / "tools" / "check_run.py"
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +40,7 @@ def _assert_complete_run(out: Path) -> dict:
     for inst in manifest["instances"]:
         for rel in inst["files"].values():
             assert (out / rel).is_file(), rel
-    if CHECK_RUN.is_file():
-        res = subprocess.run([sys.executable, str(CHECK_RUN), str(out)], capture_output=True, text=True)
-        assert res.returncode == 0, res.stdout + res.stderr
+    check_run(out)
     return manifest
 
 

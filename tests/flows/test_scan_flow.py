@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.contract import check_run
 from zvec_core.io import read_cloud
 from zvec_core.synth import GarageConfig, make_garage, save_scan
 
@@ -29,13 +31,6 @@ def _files(run: Path) -> dict[str, bytes]:
             if p.is_file() and p.name not in ("manifest.json", "report.html")}
 
 
-def _check_run(run: Path) -> None:
-    res = subprocess.run([sys.executable, str(ROOT.parent / "shared" / "tools" / "check_run.py"), str(run)],
-                         capture_output=True, text=True)
-    if (ROOT.parent / "shared" / "tools" / "check_run.py").is_file():
-        assert res.returncode == 0, res.stdout
-
-
 def test_end_to_end_then_all_cached_and_identical(garage, tmp_path):
     from flows.scan import scan_flow
 
@@ -47,7 +42,7 @@ def test_end_to_end_then_all_cached_and_identical(garage, tmp_path):
     assert all(d["cache"] == "miss" for d in m1["instances"] if d["status"] == "completed")
     assert sum(d["status"] == "completed" for d in m1["instances"]) >= 5
     run1 = tmp_path / "run1"
-    _check_run(run1)
+    check_run(run1)
     scene = read_cloud(run1 / "scene_completed.laz")
     assert {"instance_id", "completed"} <= set(scene.attributes)
     assert scene.meta["las"]["offsets"] == read_cloud(scan).meta["las"]["offsets"]
@@ -111,7 +106,7 @@ def test_failed_vehicle_fails_alone_and_rerun_redoes_only_it(garage, tmp_path, m
     assert len(failed) == 1 and "injected failure" in failed[0]["reason"]
     assert m["summary"]["completed"] >= 4
     assert (tmp_path / "r1" / "scene_completed.laz").is_file()
-    _check_run(tmp_path / "r1")
+    check_run(tmp_path / "r1")
     n_first = len(set(seen))
     monkeypatch.setattr(_prior.PriorCompleter, "complete", original)
     m2 = scan_flow(str(scan), str(tmp_path / "r2"), None, store)
@@ -227,19 +222,45 @@ def test_rerun_in_place_rewrites_only_the_manifest(garage, tmp_path):
 
 
 def test_stage_code_versions_cover_every_module_they_run():
-    """A change to any completer module must invalidate cached completions (the body fit
-    once lived outside the complete stage's version and edits to it were served stale)."""
+    """A change to any module a stage runs must invalidate its cached artifacts (the body fit
+    once lived outside the complete stage's version and edits to it were served stale): every
+    module of the stage's package, its ``__init__``, what the stage's task imports (the
+    figures in the segment artifact), and what those import, also inside a function."""
+    import ast
+    import inspect
     import pkgutil
 
+    import tasks.stages as stages
     import zvec_core.complete
     import zvec_core.segment
-    from tasks.stages import _stage_modules
+
+    def files(stage):
+        return {Path(m.__file__).resolve() for m in stages._stage_modules(stage)}
 
     for stage, package in (("complete", zvec_core.complete), ("segment", zvec_core.segment)):
-        versioned = {Path(m.__file__).resolve() for m in _stage_modules(stage)}
+        assert Path(package.__file__).resolve() in files(stage), f"{stage}: {package.__name__}/__init__"
         for info in pkgutil.iter_modules(package.__path__):
             path = Path(package.__path__[0], info.name + ".py").resolve()
-            assert path in versioned, f"{stage} stage version misses {info.name}"
+            assert path in files(stage), f"{stage} stage version misses {info.name}"
+    tasks = {"preprocess": stages.preprocess_scan, "segment": stages.segment_scan,
+             "normalize": stages.normalize_instances, "complete": stages.complete_instance}
+    aliases = {"complete_mod": "complete", "instances_mod": "instances", "normalize_mod": "normalize",
+               "preprocess_mod": "preprocess"}
+    # config and cloud only carry data into the stage (their values are in the key)
+    carriers = {"zvec_core.config", "zvec_core.cloud", "zvec_core.store", "zvec_core.errors"}
+    for stage, fn in tasks.items():
+        tree = ast.parse(inspect.getsource(fn.fn))
+        used = {f"zvec_core.{aliases[n.id]}" for n in ast.walk(tree) if isinstance(n, ast.Name) and n.id in aliases}
+        used |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        root = Path(zvec_core.__file__).parent
+        for name in sorted(m for m in used - carriers if m.startswith("zvec_core.")):
+            rel = root.joinpath(*name.split(".")[1:])
+            path = (rel.with_suffix(".py") if rel.with_suffix(".py").is_file() else rel / "__init__.py").resolve()
+            assert path in files(stage), f"{stage} stage version misses {name}, which its task imports"
+    assert Path(zvec_core.__file__).parent.joinpath("figures.py").resolve() in files("segment")
+    # a module imported inside a function only (the SAM 3 backend's) is found too
+    assert Path(zvec_core.segment.__file__).parent.joinpath("_sam3.py").resolve() in files("segment")
+    assert stages.stage_key("segment", {}, "a") != stages.stage_key("normalize", {}, "a")
 
 
 def test_flow_preflight_refuses_before_any_stage(garage, tmp_path):
@@ -277,7 +298,7 @@ def test_rerun_into_a_new_folder_copies_the_run_directory_from_the_store(garage,
     assert _files(tmp_path / "first") == _files(tmp_path / "nightly")
     assert m2["summary"] == {**m1["summary"], "cache_hits": m1["summary"]["completed"]}
     assert m2["store"] == store and m2["input"]["path"] == str(scan)
-    _check_run(tmp_path / "nightly")
+    check_run(tmp_path / "nightly")
     (tmp_path / "nightly" / "scene_completed.laz").write_bytes(b"damaged")
     monkeypatch.undo()
     scan_flow(str(scan), str(tmp_path / "nightly"), None, store)  # damaged OUT: copied again
@@ -322,7 +343,7 @@ def test_zvec_retry_redoes_the_failed_or_named_vehicles_only(garage, tmp_path, m
     m = json.loads((run / "manifest.json").read_text())
     assert m["summary"]["failed"] == 0
     assert [d["id"] for d in m["instances"] if d["cache"] == "miss"] == failed
-    _check_run(run)
+    check_run(run)
     code, out, _ = zvec("retry", run)
     assert code == 0 and "nothing to retry" in out
     other = next(d["id"] for d in m["instances"] if d["status"] == "completed" and d["id"] != failed[0])
@@ -469,3 +490,36 @@ def test_the_complete_tasks_own_retries_retry(garage, tmp_path, monkeypatch):
     m = scan_flow(str(scan), str(tmp_path / "run"), None, str(tmp_path / "store"))
     assert m["summary"]["failed"] == 0 and m["summary"]["completed"] >= 5
     assert sorted(calls.values())[-1] == 2 and list(calls.values()).count(2) == 1
+
+
+def test_zvec_demo_end_to_end(tmp_path, capsys, monkeypatch):
+    """``make demo`` is ``zvec demo``: synthesise the sample, run it, score it against its truth
+    (here a smaller sample garage; the command is the same). A second demo reuses the scan and
+    takes every vehicle from the store."""
+    import functools
+
+    import zvec_core.synth
+    from zvec_core.cli import main
+
+    small = functools.partial(GarageConfig, size=(20.0, 15.0), cars=5, points=400_000, surface_density=20)
+    monkeypatch.setattr(zvec_core.synth, "GarageConfig", small)
+    out = tmp_path / "demo"
+    with pytest.raises(SystemExit) as info:
+        main(["demo", "--out", str(out), "--seed", "3"])
+    text = capsys.readouterr().out
+    assert info.value.code in (0, None), text
+    assert (out / "garage.laz").is_file() and (out / "garage.truth.json").is_file()
+    assert "report.html" in text and (out / "run" / "report.html").is_file()
+    check_run(out / "run")
+    manifest = json.loads((out / "run" / "manifest.json").read_text())
+    done = [d for d in manifest["instances"] if d["status"] == "completed"]
+    assert len(done) >= 4 and all(d["cache"] == "miss" for d in done)
+    score = {k: float(re.search(rf"{k}\W+([0-9.]+)", text)[1]) for k in ("precision", "recall")}
+    assert score["precision"] >= 0.8 and score["recall"] >= 0.8, text  # the score table it ends with
+    scan_bytes = (out / "garage.laz").read_bytes()
+    with pytest.raises(SystemExit) as info:
+        main(["demo", "--out", str(out), "--seed", "3"])
+    assert info.value.code in (0, None)
+    assert (out / "garage.laz").read_bytes() == scan_bytes
+    again = json.loads((out / "run" / "manifest.json").read_text())
+    assert all(d["cache"] == "hit" for d in again["instances"] if d["status"] == "completed")

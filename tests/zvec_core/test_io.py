@@ -176,8 +176,8 @@ def test_ply_reader_formats_and_extra_properties(tmp_path, rng, coord, fmt):
             f.write(data.tobytes())
             f.write(struct.pack(endian + "Biii", 3, 0, 1, 2))
     cloud = read_cloud(path)
-    expect = data["x"].astype(np.float64)
-    np.testing.assert_array_equal(cloud.world[:, 0], expect)
+    expect = np.stack([data[c].astype(np.float64) for c in "xyz"], axis=1)
+    np.testing.assert_array_equal(cloud.world, expect)
     for p, t in props[3:]:
         assert cloud.attributes[p].dtype == np.dtype(np_types[t])
         np.testing.assert_array_equal(cloud.attributes[p], data[p].astype(np_types[t]))
@@ -292,7 +292,7 @@ def _corpus(tmp_path, rng):
         ("scan", b"1 2 3\n", UnsupportedFormatError, "no extension"),
         ("magic.las", b"NOPE" + las[4:], CorruptFileError, "not a LAS/LAZ file"),
         ("short.las", las[: len(las) - 30 * 10], CorruptFileError, "header claims 100 points"),
-        ("cut.laz", laz[: len(laz) // 2], CorruptFileError, "LAS/LAZ"),
+        ("cut.laz", laz[: len(laz) // 2], CorruptFileError, "LAZ chunk table is damaged or missing"),
         ("zero.las", b"", CorruptFileError, "not a LAS/LAZ file"),
         ("empty.las", empty_bytes, EmptyCloudError, "zero points"),
         ("magic.ply", b"plx\n" + _ply_binary(3, 3)[4:], CorruptFileError, "not a PLY file"),

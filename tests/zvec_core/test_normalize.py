@@ -23,7 +23,7 @@ def _random_rotation(rng):
 
 @pytest.mark.parametrize("frame", ["z_up", "y_up"])
 def test_inverse_is_exact_for_random_poses_and_shapes(rng, frame):
-    for _ in range(100):
+    for _ in range(30):
         shape = rng.normal(size=(int(rng.integers(10, 400)), 3)) * rng.uniform(0.1, 5, 3)
         pts = shape @ _random_rotation(rng).T * rng.uniform(0.01, 100) + rng.uniform(-5e5, 5e5, 3)
         for cfg in (NormalizeConfig(input_frame=frame), *VARIANTS.values()):

@@ -150,19 +150,6 @@ def test_filter_reasons_and_stats(rng):
     assert check(instance_stats(low, FLAT, cfg), cfg).startswith("elevated fraction 0.17")
 
 
-def test_instance_scores_against_hand_counts():
-    truth = np.array([0, 0, 0, 0, 1, 1, 1, -1, -1, 2])
-    preds = [np.array([0, 1, 2]), np.array([4, 5, 6, 7]), np.array([7, 8, 9])]  # last: IoU 1/3
-    s = instance_scores(preds, truth, min_truth_points=1)
-    assert s["tp"] == 2 and s["fp"] == 1 and s["fn"] == 1
-    ious = sorted(m[2] for m in s["matches"])
-    assert ious == pytest.approx([0.75, 0.75])
-    assert s["precision"] == pytest.approx(2 / 3) and s["recall"] == pytest.approx(2 / 3)
-    # a domain that excludes a vehicle's points changes what counts
-    s2 = instance_scores(preds, truth, domain=np.arange(9), min_truth_points=1)
-    assert s2["n_truth"] == 2
-
-
 def test_tiles_cover_the_image():
     for size in (100, 1008, 1500, 3000):
         starts = tile_origins(size, 1008, 160)

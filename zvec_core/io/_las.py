@@ -63,6 +63,31 @@ def claimed_points(path: Path, header: laspy.LasHeader) -> int:
     return claimed
 
 
+def _check_chunk_table(path: Path, header: laspy.LasHeader) -> None:
+    """:class:`CorruptFileError` if a LAZ file's chunk table is damaged: lazrs aborts the
+    whole process (not an exception) on a table that claims billions of chunks. The table's
+    offset is the int64 at the start of the point data; the table starts with its version
+    (0) and chunk count (LASzip's laszip_dll.cpp, read_chunk_table); an offset of -1 (a
+    streaming writer's) is left to lazrs, which then scans the chunks."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        f.seek(header.offset_to_point_data)
+        raw = f.read(8)
+        table = struct.unpack("<q", raw)[0] if len(raw) == 8 else None
+        if table == -1:
+            return
+        head = b""
+        if table is not None and header.offset_to_point_data + 8 <= table <= size - 8:
+            f.seek(table)
+            head = f.read(8)
+    ok = len(head) == 8
+    if ok:
+        version, chunks = struct.unpack("<II", head)
+        ok = version == 0 and 0 < chunks <= max(int(header.point_count), 1)
+    if not ok:
+        raise CorruptFileError("LAZ chunk table is damaged or missing (truncated?)", path)
+
+
 def read_las(path: Path) -> PointCloud:
     head = read_head(path, 375)
     if head[:4] != LAS_MAGIC:
@@ -75,6 +100,8 @@ def read_las(path: Path) -> PointCloud:
             header = reader.header
             claimed = claimed_points(path, header)
             compressed = compressed or header.are_points_compressed
+            if header.are_points_compressed:
+                _check_chunk_table(path, header)
             points = reader.read_points(claimed)
     except InputError:
         raise
@@ -279,8 +306,11 @@ def _vlr(rec: dict) -> laspy.VLR:
 def _fit_dimension(las: laspy.LasData, name: str, values: np.ndarray) -> np.ndarray:
     """Cast ``values`` to the dimension's dtype; clip to its range (bit fields too)."""
     dim = las.point_format.dimension_by_name(name)
-    target = np.dtype(dim.dtype).base if dim.dtype is not None else np.asarray(values).dtype
     values = np.asarray(values)
+    if dim.dtype is None:  # a bit field (return number, classification of formats 0-5, flags)
+        target = np.dtype(np.uint8 if dim.num_bits <= 8 else np.uint16)
+    else:
+        target = np.dtype(dim.dtype).base
     if values.dtype == target:
         out = values
     elif np.issubdtype(target, np.integer):

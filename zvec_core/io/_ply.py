@@ -61,7 +61,8 @@ def _parse_header(f, path: Path):
             raise CorruptFileError("PLY header has no 'end_header' line", path)
         if read > _MAX_HEADER:
             raise CorruptFileError("PLY header longer than 1 MiB (not a PLY file?)", path)
-        words = line.decode("ascii", "replace").split()
+        shown = line.decode("ascii", "replace").strip()  # for messages: the line as text
+        words = shown.split()
         if not words:
             continue
         key = words[0]
@@ -69,15 +70,15 @@ def _parse_header(f, path: Path):
             break
         if key == "format":
             if len(words) < 2 or words[1] not in _FORMATS:
-                raise CorruptFileError(f"unknown PLY format line {line.strip()!r}", path)
+                raise CorruptFileError(f"unknown PLY format line {shown!r}", path)
             fmt = words[1]
         elif key == "element":
             try:
                 elements.append(_Element(words[1], int(words[2])))
             except (IndexError, ValueError):
-                raise CorruptFileError(f"bad PLY element line {line.strip()!r}", path) from None
+                raise CorruptFileError(f"bad PLY element line {shown!r}", path) from None
             if elements[-1].count < 0:
-                raise CorruptFileError(f"negative element count in {line.strip()!r}", path)
+                raise CorruptFileError(f"negative element count in {shown!r}", path)
         elif key == "property":
             if not elements:
                 raise CorruptFileError("PLY property before any element", path)
@@ -86,7 +87,7 @@ def _parse_header(f, path: Path):
                 elements[-1].props.append((words[-1], "list"))
                 continue
             if len(words) != 3 or words[1] not in _PLY_TYPES:
-                raise CorruptFileError(f"bad PLY property line {line.strip()!r}", path)
+                raise CorruptFileError(f"bad PLY property line {shown!r}", path)
             elements[-1].props.append((words[2], _PLY_TYPES[words[1]]))
         elif key in ("comment", "obj_info"):
             comments.append(line.decode("utf-8", "replace").rstrip("\r\n")[len(key) + 1 :])
