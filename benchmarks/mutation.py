@@ -28,7 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
 MODULES: dict[str, list[str]] = {
     "zvec_core/normalize.py": ["tests/zvec_core/test_normalize.py"],
     "zvec_core/recompose.py": ["tests/zvec_core/test_recompose.py", "tests/zvec_core/test_normalize.py"],
-    "zvec_core/instances.py": ["tests/zvec_core/test_segment.py", "tests/zvec_core/test_segment_hard.py"],
+    "zvec_core/instances.py": ["tests/zvec_core/test_instances.py", "tests/zvec_core/test_segment.py",
+                               "tests/zvec_core/test_segment_hard.py"],
     "zvec_core/metrics.py": ["tests/zvec_core/test_metrics.py"],
     "zvec_core/store.py": ["tests/zvec_core/test_store.py"],
     "zvec_core/io/_las.py": ["tests/zvec_core/test_las.py", "tests/zvec_core/test_io.py"],

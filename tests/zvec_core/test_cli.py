@@ -116,7 +116,10 @@ def test_info_on_ply(tmp_path):
     path = write_cloud(tmp_path / "p.ply", PointCloud(np.eye(3), attributes={"s": np.arange(3.0)}))
     result = runner.invoke(app, ["info", str(path)])
     assert result.exit_code == 0
-    assert "ply" in result.output and "3" in result.output
+    out = result.output
+    assert re.search(r"format\s+│ ply ", out) and re.search(r"points\s+│ 3 ", out)
+    assert re.search(r"x range\s+│ 0\.000 … 1\.000  \(1\.000 m\)", out)
+    assert re.search(r"│ s\s+│ float64 │\s+0 │\s+2 │", out)  # the attribute with its range
 
 
 def test_preprocess_command_writes_cleaned_las(tmp_path, capsys):
@@ -172,6 +175,12 @@ def test_ablation_command(capsys):
     table = json.loads(stdout)
     assert set(table) == {"none", "center", "orient", "full"}
     assert set(table["full"]) == {"chamfer_l1", "chamfer_l2", "emd", "sinkhorn"}
+    # the identity completer does not depend on the frame: every variant scores the same, as
+    # mean and spread over the instances
+    for metric, (mean, spread) in table["none"].items():
+        assert 0 < mean < 0.5 and spread >= 0, metric
+        for variant in ("center", "orient", "full"):
+            assert table[variant][metric] == pytest.approx([mean, spread], rel=1e-9), (variant, metric)
 
 
 def test_complete_and_robustness_commands(tmp_path, capsys):
@@ -192,18 +201,24 @@ def test_complete_and_robustness_commands(tmp_path, capsys):
     assert set(done.attributes["intensity"][flag == 1]) == {900}
     # it says what it made of the vehicle, in metres
     body = re.search(r"body: ([\d.]+) m long \((.+?)\), ([\d.]+) m wide", stdout)
-    assert body and abs(float(body[1]) - pv.length) < 0.15 * pv.length and abs(float(body[3]) - pv.width) < 0.03 * pv.width
+    assert body and abs(float(body[1]) - pv.length) < 0.03 * pv.length and abs(float(body[3]) - pv.width) < 0.03 * pv.width
+    assert body[2] == "seen"  # the side view sees the whole length
     assert "(one side and the end faces seen)" in stdout
     # with the ground given (the vehicle stands at z = 0 + 100 m), nothing is generated below it
     code, _, _ = run_main(["complete", str(src), "--out", str(tmp_path / "g.laz"), "--ground", "100"], capsys)
     assert code == 0
     g = read_cloud(tmp_path / "g.laz")
-    assert g.world[g.attributes["completed"] == 1, 2].min() > 100.0 - 0.02
+    z = g.world[g.attributes["completed"] == 1, 2]
+    assert 100.0 - 0.02 < z.min() < 100.0 + 0.1  # down to the floor (the tyres' far side), not below
     code, stdout, _ = run_main(["robustness", str(src), "--json"], capsys)
     res = json.loads(stdout)
     floor = res.pop("kl_noise_floor")
     assert set(res) == {"0.5", "0.25", "0.1", "0.05", "0.01"} and floor > 0
-    assert all(v["vs_raw_full"] >= 0 for v in res.values())
+    assert all(set(v) == {"vs_raw_down", "vs_raw_full", "vs_completed_full", "n"} and v["n"] == 1
+               for v in res.values())
+    # KL against the full input's completion grows as less of the input is kept
+    kl = [res[r]["vs_completed_full"] for r in ("0.5", "0.1", "0.01")]
+    assert 0 < kl[0] < kl[1] < kl[2], kl
     # the floor given in world coordinates, as for zvec complete
     code, stdout, _ = run_main(["robustness", str(src), "--ground", "100", "--json"], capsys)
     assert code == 0 and set(json.loads(stdout)) == set(res) | {"kl_noise_floor"}

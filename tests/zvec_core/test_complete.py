@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from zvec_core.complete import IdentityCompleter, get_completer
 from zvec_core.complete._body import thin
@@ -79,7 +80,16 @@ def test_one_side_view_is_mirrored_to_the_far_side(side_view):
     restored = t.inverse(out.points)
     before = chamfer_l1_genpc(pv.points, pv.surface)
     after = chamfer_l1_genpc(restored, pv.surface)
-    assert after < 0.7 * before  # the far side appears
+    assert after < 0.7 * before
+    # the far side appears, where the true far side is: canonical z is across the car
+    seen = np.sign(canonical[:, 2].mean())
+    gen = out.points[out.generated]
+    far_gen = gen[np.sign(gen[:, 2]) != seen]
+    assert len(far_gen) > 0.8 * len(gen)
+    assert np.mean(cKDTree(pv.surface).query(t.inverse(far_gen))[0] < 0.05) > 0.95  # on the surface
+    far_true = pv.surface[np.sign(t.forward(pv.surface)[:, 2]) != seen]
+    recall = [np.mean(cKDTree(c).query(far_true)[0] < 0.05) for c in (pv.points, restored)]
+    assert recall[0] < 0.2 and recall[1] > 0.6, recall  # 0.10 → 0.73 here
     full = t.inverse(get_completer().complete(canonical).points)
     assert chamfer_l1_genpc(full, pv.surface) < 0.7 * before
 
@@ -89,14 +99,16 @@ def test_generated_density_matches_the_observation(side_view):
     out = get_completer().complete(canonical)
     s_obs = observed_spacing(canonical)
     s_gen = observed_spacing(out.points[out.generated])
-    assert 0.5 < s_gen / s_obs < 2.5
+    assert 0.75 < s_gen / s_obs < 1.5  # spacing 1.34× here: density within ~2× of the scan's
 
 
 def test_thinning_keeps_one_point_per_voxel(rng):
     pts = rng.random((5000, 3))
     kept = thin(pts, 0.1)
     keys = {tuple(k) for k in np.floor((kept - pts.min(0)) / 0.1).astype(int)}
-    assert len(keys) == len(kept) <= 1000
+    occupied = {tuple(k) for k in np.floor((pts - pts.min(0)) / 0.1).astype(int)}
+    assert len(keys) == len(kept) == len(occupied)  # one in every occupied voxel, no more
+    assert (cKDTree(pts).query(kept)[0] == 0).all()  # input points, not voxel centres
 
 
 def test_bad_complete_config():
@@ -151,7 +163,6 @@ def test_conform_brings_generated_points_nearer_the_true_surface():
     canonical, t = normalize(pv.points)
     ground = float(t.forward(pv.center[None])[0, 1])
     truth = t.forward(pv.surface)
-    from scipy.spatial import cKDTree
 
     err = {}
     for on in (False, True):
@@ -177,7 +188,6 @@ def garage_vehicles():
 def test_confidence_ranks_generated_points_by_their_true_error(garage_vehicles):
     """Per vehicle, the generated points' confidence against their distance to the true
     surface: rank-correlated (Spearman), and the confident half is the more precise."""
-    from scipy.spatial import cKDTree
     from scipy.stats import spearmanr
 
     from zvec_core.normalize import normalize

@@ -212,13 +212,14 @@ def test_pcd_binary_compressed_via_open3d(tmp_path, rng):
 
     pts = rng.random((100, 3))
     pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts.astype(np.float32)))
-    pcd.point.intensity = o3d.core.Tensor(rng.random((100, 1)).astype(np.float32))
+    intensity = rng.random((100, 1)).astype(np.float32)
+    pcd.point.intensity = o3d.core.Tensor(intensity)
     path = tmp_path / "c.pcd"
     o3d.t.io.write_point_cloud(str(path), pcd, compressed=True)
     assert b"binary_compressed" in path.read_bytes()[:400]
     cloud = read_cloud(path)
     np.testing.assert_allclose(cloud.world, pts, atol=1e-6)
-    assert "intensity" in cloud.attributes
+    np.testing.assert_array_equal(cloud.attributes["intensity"].reshape(-1), intensity[:, 0])
 
 
 def test_foreign_parquet_world_coordinates(tmp_path):

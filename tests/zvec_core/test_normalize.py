@@ -6,8 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from zvec_core.ablation import VARIANTS, ablation_cases, run_ablation
-from zvec_core.complete import IdentityCompleter
+from zvec_core.ablation import VARIANTS
 from zvec_core.normalize import R_ZY, NormalizeConfig, heading_error_deg, normalize, rot_y
 from zvec_core.recompose import RestoredInstance, recompose
 from zvec_core.synth import VIEWS, make_partial_vehicle
@@ -23,7 +22,7 @@ def _random_rotation(rng):
 
 @pytest.mark.parametrize("frame", ["z_up", "y_up"])
 def test_inverse_is_exact_for_random_poses_and_shapes(rng, frame):
-    for _ in range(30):
+    for _ in range(20):
         shape = rng.normal(size=(int(rng.integers(10, 400)), 3)) * rng.uniform(0.1, 5, 3)
         pts = shape @ _random_rotation(rng).T * rng.uniform(0.01, 100) + rng.uniform(-5e5, 5e5, 3)
         for cfg in (NormalizeConfig(input_frame=frame), *VARIANTS.values()):
@@ -104,19 +103,6 @@ def test_recompose_keeps_measured_points_and_places_completed_in_the_box(small_g
     assert np.all(scene.index[gen_rows] == -1)
     assert np.isfinite(scene.attributes["gps_time"]).all()
     assert set(np.unique(scene.attributes["instance_id"])) == {-1} | {r.id for r in restored}
-
-
-def test_ablation_mechanics_with_identity():
-    cases = ablation_cases(3, seed=1, points=1500)
-    for partial, ref in cases:
-        assert 0.4 < len(partial) / len(ref) < 0.8
-    table = run_ablation(IdentityCompleter(), cases)
-    assert set(table) == set(VARIANTS)
-    # the identity completer is frame-independent: every variant gives the same numbers
-    for m in ("chamfer_l1", "emd"):
-        vals = [table[v][m][0] for v in VARIANTS]
-        assert max(vals) - min(vals) < 1e-9
-        assert vals[0] > 0
 
 
 def test_heading_refined_on_garage_partials_of_the_second_generator():

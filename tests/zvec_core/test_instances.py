@@ -1,0 +1,148 @@
+"""The instance filter's pieces one at a time: each reason of the filter at its boundary with
+its exact line, the confidence ramps, the footprint of known rectangles, Eq. 2's statistics
+of a known box."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from zvec_core.config import FilterConfig
+from zvec_core.instances import (InstanceStats, _ramp, _row_of_small_things, check, footprint,
+                                 instance_stats, vehicle_confidence)
+from zvec_core.preprocess import Plane
+
+CFG = FilterConfig()
+CAR = dict(n_points=5000, height=1.5, length=4.5, width=1.8, center_xy=(0.0, 0.0), yaw_deg=0.0,
+           elevated_fraction=0.8, z_std=0.4)
+
+
+def _stats(**change):
+    return InstanceStats(**{**CAR, **change})
+
+
+def test_defaults_are_the_documented_bounds():
+    assert (CFG.n_min, CFG.h_min, CFG.h_max, CFG.l_min, CFG.l_max, CFG.w_min, CFG.w_max) == (
+        300, 1.25, 2.3, 1.5, 6.5, 1.3, 2.7)
+    assert (CFG.elevated_height, CFG.tau_ratio, CFG.tau_std) == (0.5, 0.3, 0.15)
+
+
+REASONS = [
+    (dict(n_points=299), None, "points 299 < n_min 300"),
+    (dict(n_points=300), None, None),
+    (dict(height=1.24), None, "height 1.24 m < h_min 1.25 m"),
+    (dict(height=1.25), None, None),
+    (dict(height=2.31), None, "height 2.31 m > h_max 2.3 m"),
+    (dict(height=2.3), None, None),
+    (dict(length=6.51, width=2.0), None, "length 6.51 m > l_max 6.5 m"),
+    (dict(length=6.5, width=2.0), None, None),
+    (dict(length=1.49, width=1.4), None, "length 1.49 m < l_min 1.5 m"),
+    (dict(length=1.5, width=1.4), None, None),
+    (dict(width=1.29), None, "width 1.29 m < w_min 1.3 m (not vehicle-shaped: a side, a wall, a row of small things)"),
+    (dict(width=1.3), None, None),
+    (dict(width=0.8, length=2.0), None,
+     "width 0.80 m < w_min 1.3 m (one end seen only: 2.00 m across, 0.80 m deep — too little to complete)"),
+    (dict(width=0.79, length=2.0), None,
+     "width 0.79 m < w_min 1.3 m (not vehicle-shaped: a side, a wall, a row of small things)"),
+    (dict(width=1.0, length=2.71), None,
+     "width 1.00 m < w_min 1.3 m (not vehicle-shaped: a side, a wall, a row of small things)"),
+    (dict(width=1.0, length=2.7), None,
+     "width 1.00 m < w_min 1.3 m (one end seen only: 2.70 m across, 1.00 m deep — too little to complete)"),
+    (dict(width=2.71), None, "width 2.71 m > w_max 2.7 m (wider than one vehicle)"),
+    (dict(width=2.7), None, None),
+    (dict(length=6.0, width=1.4), dict(max_aspect=4.0), "length / width 4.3 > 4"),
+    (dict(length=5.6, width=1.4), dict(max_aspect=4.0), None),
+    (dict(elevated_fraction=0.29), None, "elevated fraction 0.29 < τ_ratio 0.3 (points above 0.5 m)"),
+    (dict(elevated_fraction=0.3), None, None),
+    (dict(z_std=0.14), None, "height spread σ_z 0.14 m < τ_std 0.15 m"),
+    (dict(z_std=0.15), None, None),
+]
+
+
+@pytest.mark.parametrize("change,config,reason", REASONS, ids=[str(r[0]) for r in REASONS])
+def test_each_reason_at_its_boundary(change, config, reason):
+    assert check(_stats(**change), FilterConfig(**(config or {}))) == reason
+
+
+def test_the_first_failure_is_the_reason():
+    assert check(_stats(n_points=10, height=9.0, width=0.1), CFG) == "points 10 < n_min 300"
+    assert check(_stats(height=9.0, width=0.1), CFG).startswith("height 9.00 m > h_max")
+
+
+def test_ramps_and_confidence():
+    assert [_ramp(x, 1, 2, 4, 5) for x in (0.5, 1, 1.5, 2, 3, 4, 4.5, 5, 6)] == [0, 0, 0.5, 1, 1, 1, 0.5, 0, 0]
+    assert vehicle_confidence(_stats(), CFG) == 1.0
+    assert vehicle_confidence(_stats(elevated_fraction=0.3), CFG) == 0.5  # ρ / 0.6
+    # the weakest membership: length 2.35 m is half-way up from l_min 1.5 to 3.2
+    assert vehicle_confidence(_stats(length=2.35), CFG) == pytest.approx(0.5)
+    assert vehicle_confidence(_stats(width=2.6), CFG) == pytest.approx(0.5)  # half-way down to w_max
+    assert vehicle_confidence(_stats(height=1.275), CFG) == pytest.approx(0.5)  # h_min 1.25 → 1.3
+    assert vehicle_confidence(_stats(length=6.3), CFG) == pytest.approx(0.5)  # 6.1 → l_max 6.5
+    assert vehicle_confidence(_stats(height=2.3), CFG) > 0.99  # h_max itself still a vehicle
+    assert vehicle_confidence(_stats(length=6.5), CFG) < 1e-6
+    assert vehicle_confidence(_stats(width=1.3), CFG) == 0.0
+    assert vehicle_confidence(_stats(length=4.123456, width=1.43), CFG) == round(
+        vehicle_confidence(_stats(length=4.123456, width=1.43), CFG), 4)
+
+
+@pytest.mark.parametrize("angle", [0.0, 30.0, 90.0, 123.0])
+def test_footprint_of_a_rotated_rectangle(angle):
+    g = np.stack(np.meshgrid(np.linspace(-2.25, 2.25, 46), np.linspace(-0.9, 0.9, 19)), -1).reshape(-1, 2)
+    a = np.radians(angle)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    xy = g @ rot.T + [10.0, -4.0]
+    length, width, centre, yaw = footprint(xy)
+    # fewer than 500 points: the rectangle's own extents, no trimming
+    assert length == pytest.approx(4.5, abs=1e-3) and width == pytest.approx(1.8, abs=1e-3)
+    assert centre == pytest.approx((10.0, -4.0), abs=1e-3)
+    assert min(abs(yaw - angle % 180), 180 - abs(yaw - angle % 180)) < 0.5 and 0 <= yaw < 180
+
+
+def test_footprint_trims_stray_points_of_large_instances():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform([-2.25, -0.9], [2.25, 0.9], (5000, 2))
+    xy[:3] = [[6.0, 0.0], [-6.0, 0.0], [0.0, 3.0]]  # three ghosts far out
+    length, width, _, _ = footprint(xy)
+    assert length == pytest.approx(4.5, abs=0.05) and width == pytest.approx(1.8, abs=0.05)
+    assert footprint(xy[3:13])[0] < 4.5  # small instances are not trimmed...
+    assert footprint(np.r_[xy[3:300], xy[:1]])[0] > 8  # ...so a ghost counts
+    assert footprint(np.zeros((0, 2))) == (0.0, 0.0, (0.0, 0.0), 0.0)
+    assert footprint(np.array([[1.0, 2.0], [3.0, 4.0]])) == (0.0, 0.0, (2.0, 3.0), 0.0)
+
+
+def test_statistics_of_a_known_box_on_a_tilted_floor():
+    rng = np.random.default_rng(1)
+    n = 4000
+    local = np.c_[rng.uniform(-2, 2, n), rng.uniform(-0.8, 0.8, n), rng.uniform(0.1, 1.5, n)]
+    tilt = np.radians(3.0)
+    normal = np.array([np.sin(tilt), 0.0, np.cos(tilt)])
+    ground = Plane(normal=normal.tolist(), d=-1.0)  # n·p = -1: the floor 1 m below the origin
+    # build the points on that floor: x along the slope, heights along its normal
+    e1 = np.array([np.cos(tilt), 0.0, -np.sin(tilt)])
+    xyz = local[:, :1] * e1 + local[:, 1:2] * [0, 1, 0] + (local[:, 2:3] - 1.0) * normal
+    s = instance_stats(xyz, ground, CFG)
+    h = local[:, 2]
+    assert s.n_points == n
+    assert s.height == pytest.approx(np.percentile(h, 99.5), abs=1e-9)
+    assert s.elevated_fraction == pytest.approx(np.mean(h > 0.5))
+    assert s.z_std == pytest.approx(np.std(h), abs=1e-9)
+    assert s.length == pytest.approx(4.0, abs=0.02) and s.width == pytest.approx(1.6, abs=0.02)
+    empty = instance_stats(np.zeros((0, 3)), ground, CFG)
+    assert (empty.n_points, empty.height, empty.elevated_fraction, empty.z_std) == (0, 0.0, 0.0, 0.0)
+
+
+def test_a_row_of_small_things_and_what_is_not_one():
+    rng = np.random.default_rng(2)
+
+    def block(x0, width, n=400):
+        return np.c_[rng.uniform(x0, x0 + width, n), rng.uniform(0, 2.0, n)]
+
+    row = np.concatenate([block(0.0, 0.8), block(1.1, 0.8), block(2.2, 0.8)])  # 0.3 m apart
+    assert _row_of_small_things(row, CFG) == ("3 separate things side by side, each under 1.3 m "
+                                              "(motorcycles, bicycles, trolleys)")
+    assert _row_of_small_things(np.concatenate([block(0.0, 0.8), block(1.1, 0.8)]), CFG) is None  # two
+    close = np.concatenate([block(0.0, 0.8), block(0.9, 0.8), block(1.8, 0.8)])  # 10 cm gaps: one thing
+    assert _row_of_small_things(close, CFG) is None
+    wide = np.concatenate([block(0.0, 0.8), block(1.1, 1.5), block(2.9, 0.8)])  # one as wide as a car
+    assert _row_of_small_things(wide, CFG) is None
+    assert _row_of_small_things(row[:2], CFG) is None
