@@ -146,3 +146,37 @@ def test_a_row_of_small_things_and_what_is_not_one():
     wide = np.concatenate([block(0.0, 0.8), block(1.1, 1.5), block(2.9, 0.8)])  # one as wide as a car
     assert _row_of_small_things(wide, CFG) is None
     assert _row_of_small_things(row[:2], CFG) is None
+
+
+def _profile(rng, *blocks):
+    """Points along one axis: (start, end, points per metre) blocks."""
+    return np.concatenate([rng.uniform(a, b, int((b - a) * d)) for a, b, d in blocks])
+
+
+def test_a_car_joined_to_its_neighbours_side_is_cut_in_the_gap():
+    from zvec_core.instances import _gap_beside
+
+    rng = np.random.default_rng(3)
+    # a car 1.8 m across, a 0.2 m gap with a few mirror returns, the neighbour's side 0.3 m
+    u = _profile(rng, (0.0, 1.8, 2000), (1.8, 2.0, 50), (2.0, 2.3, 2000))
+    found = _gap_beside(u, CFG)
+    assert found is not None
+    ratio, left = found
+    assert 0 <= ratio <= 0.4
+    assert left[u < 1.75].all() and not left[u > 2.05].any()  # the cut lies in the gap
+    # the same seen from the other side
+    ratio2, left2 = _gap_beside(-u, CFG)
+    assert ratio2 == pytest.approx(ratio, abs=0.1) and not left2[u < 1.75].any()
+
+
+def test_what_is_not_a_gap_beside():
+    from zvec_core.instances import _gap_beside
+
+    rng = np.random.default_rng(4)
+    # a van whose roof was not seen: two sides with 1.6 m of nothing between (a wide valley)
+    assert _gap_beside(_profile(rng, (0.0, 0.2, 3000), (1.8, 2.0, 3000)), CFG) is None
+    # a gap with as many points as the sides (40 % of the lower peak or more): no gap
+    assert _gap_beside(_profile(rng, (0.0, 1.8, 2000), (1.8, 2.0, 1000), (2.0, 2.3, 2000)), CFG) is None
+    # a gap with under w_min on both sides
+    assert _gap_beside(_profile(rng, (0.0, 1.0, 2000), (1.0, 1.2, 20), (1.2, 2.2, 2000)), CFG) is None
+    assert _gap_beside(rng.uniform(0, 0.2, 500), CFG) is None  # too short to have one

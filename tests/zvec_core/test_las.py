@@ -259,3 +259,50 @@ def test_short_error_text():
     assert _short(ValueError("first line\nsecond")) == "first line"
     assert _short(ValueError("   ")) == "ValueError" and _short(KeyError()) == "KeyError"
     assert _short(ValueError("x" * 300)) == "x" * 200
+
+
+def test_chunk_table_header_checks(tmp_path):
+    from zvec_core.io._las import _check_chunk_table, _extra_type
+
+    _las(tmp_path / "k.laz", n=3000, compress=True)
+    good = bytearray((tmp_path / "k.laz").read_bytes())
+    header = laspy.open(str(tmp_path / "k.laz")).header
+    off = header.offset_to_point_data
+    table = struct.unpack_from("<q", good, off)[0]
+    _check_chunk_table(tmp_path / "k.laz", header)  # a sound file passes
+    for version, chunks in ((5, 1), (0, 0), (0, 2**32 - 1), (0, 3001)):
+        bad = bytearray(good)
+        struct.pack_into("<II", bad, table, version, chunks)
+        (tmp_path / "b.laz").write_bytes(bytes(bad))
+        with pytest.raises(CorruptFileError, match="chunk table is damaged"):
+            read_las(tmp_path / "b.laz")
+    (tmp_path / "cut.laz").write_bytes(bytes(good[:off + 4]))  # not even the table's offset
+    with pytest.raises(CorruptFileError, match="chunk table is damaged"):
+        read_las(tmp_path / "cut.laz")
+    _las(tmp_path / "one.laz", n=1, compress=True)  # one point, one chunk: as many chunks as points
+    assert len(read_las(tmp_path / "one.laz").xyz) == 1
+    assert _extra_type(np.array([True, False])) == "u1" and _extra_type(np.zeros((2, 3), np.int16)) == "3i2"
+
+
+def test_header_only_las_holds_zero_points(tmp_path):
+    _las(tmp_path / "h.las", n=10)
+    off = laspy.open(str(tmp_path / "h.las")).header.offset_to_point_data
+    (tmp_path / "h.las").write_bytes((tmp_path / "h.las").read_bytes()[:off])
+    with pytest.raises(CorruptFileError) as info:
+        read_las(tmp_path / "h.las")
+    assert info.value.problem == "header claims 10 points but the file holds only 0 (truncated?)"
+
+
+def test_bit_fields_already_of_their_type_are_clipped_too():
+    las0 = laspy.LasData(laspy.LasHeader(point_format=0, version="1.2"))
+    out = _fit_dimension(las0, "return_number", np.array([1, 7, 8, 40], np.uint8))
+    assert out.dtype == np.uint8 and list(out) == [1, 7, 7, 7]
+    assert _fit_dimension(las0, "return_number", np.array([2.0])).dtype == np.uint8
+
+
+def test_a_vlr_description_is_written_back(tmp_path):
+    cloud = read_las(_las_path(tmp_path))
+    cloud.meta["las"]["vlrs"].append({"user_id": "u", "record_id": 4, "description": "kept", "data": "AQ=="})
+    write_las(tmp_path / "w.las", cloud)
+    las = laspy.read(str(tmp_path / "w.las"))
+    assert [v.description for v in las.header.vlrs if v.user_id == "u"] == ["kept"]

@@ -129,3 +129,46 @@ def test_heading_refined_on_garage_partials_of_the_second_generator():
     print(f"\nheading error: median {np.median(errors):.2f}° (rectangle {np.median(rectangle):.2f}°)")
     assert np.median(errors) <= 0.5 and max(errors) <= 2.0, errors
     assert np.median(errors) < 0.5 * np.median(rectangle), (np.median(errors), np.median(rectangle))
+
+
+def test_ground_height_and_long_axis_in_both_frames(rng):
+    """The floor under a vehicle in canonical y, and canonical +X in the input frame, checked
+    against the transform itself on a tilted floor."""
+    pv = make_partial_vehicle(4, view="side", points=3000)
+    tilt = np.radians(4.0)
+    normal = np.array([0.0, np.sin(tilt), np.cos(tilt)])
+    d = 0.3
+    pts = pv.points + [2.0, -1.0, 0.3]
+    canonical, t = normalize(pts)
+    c = pts.mean(axis=0)
+    foot = c - (c @ normal - d) * normal
+    assert foot @ normal == pytest.approx(d)
+    assert t.ground_height(pts, normal, d) == pytest.approx(t.forward(foot[None])[0, 1], abs=1e-12)
+    lower = t.ground_height(pts, normal, d - 0.5)
+    assert lower == pytest.approx(t.ground_height(pts, normal, d) - 0.5 * np.cos(tilt) / t.scale, rel=0.05)
+    axis = t.long_axis_input()
+    assert np.linalg.norm(axis) == pytest.approx(1.0)
+    x0, x1 = t.inverse(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]))
+    np.testing.assert_allclose(axis, (x1 - x0) / np.linalg.norm(x1 - x0), atol=1e-12)
+    yup = normalize(pts[:, [0, 2, 1]], NormalizeConfig(input_frame="y_up"))[1]
+    a0, a1 = yup.inverse(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]))
+    np.testing.assert_allclose(yup.long_axis_input(), (a1 - a0) / np.linalg.norm(a1 - a0), atol=1e-12)
+
+
+def test_pca_heading_is_the_long_side_pointing_to_positive_x():
+    from zvec_core.normalize import _heading_pca
+
+    rng = np.random.default_rng(5)
+    for deg in (0.0, 20.0, 80.0, 100.0, 170.0, -60.0):
+        a = np.radians(deg)
+        box = rng.uniform([-2.3, -0.9], [2.3, 0.9], (3000, 2))
+        q = box @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+        d = _heading_pca(q - q.mean(axis=0))
+        want = np.array([np.cos(a), np.sin(a)]) * (1 if np.cos(a) >= 0 else -1)
+        assert d[0] >= 0 and np.linalg.norm(d) == pytest.approx(1.0)
+        assert abs(d @ want) == pytest.approx(1.0, abs=2e-3), deg
+    # most points at the two long edges: the variance is largest across the box, but the
+    # heading is its longer side (the paper's 90° rule)
+    q = np.r_[rng.uniform([-1.0, -0.5], [1.0, 0.5], (200, 2)), [[0.0, 0.95]] * 400, [[0.0, -0.95]] * 400]
+    d = _heading_pca(q - q.mean(axis=0))
+    assert abs(d[0]) == pytest.approx(1.0, abs=1e-4)
