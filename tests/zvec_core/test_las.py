@@ -279,6 +279,8 @@ def test_chunk_table_header_checks(tmp_path):
     (tmp_path / "cut.laz").write_bytes(bytes(good[:off + 4]))  # not even the table's offset
     with pytest.raises(CorruptFileError, match="chunk table is damaged"):
         read_las(tmp_path / "cut.laz")
+    _las(tmp_path / "none.laz", n=0, compress=True)  # no points: no chunk to check, an empty cloud
+    assert read_las(tmp_path / "none.laz").xyz.shape == (0, 3)
     _las(tmp_path / "one.laz", n=1, compress=True)  # one point, one chunk: as many chunks as points
     assert len(read_las(tmp_path / "one.laz").xyz) == 1
     assert _extra_type(np.array([True, False])) == "u1" and _extra_type(np.zeros((2, 3), np.int16)) == "3i2"

@@ -172,3 +172,17 @@ def test_pca_heading_is_the_long_side_pointing_to_positive_x():
     q = np.r_[rng.uniform([-1.0, -0.5], [1.0, 0.5], (200, 2)), [[0.0, 0.95]] * 400, [[0.0, -0.95]] * 400]
     d = _heading_pca(q - q.mean(axis=0))
     assert abs(d[0]) == pytest.approx(1.0, abs=1e-4)
+
+
+def test_rectangle_snap_takes_the_long_side_with_positive_x():
+    from zvec_core.normalize import _refine_with_rectangle
+
+    rng = np.random.default_rng(6)
+    for deg in (10.0, 75.0, 100.0, 160.0):
+        a = np.radians(deg)
+        long_axis = np.array([np.cos(a), np.sin(a)])
+        q = rng.uniform([-2.3, -0.9], [2.3, 0.9], (2000, 2)) @ np.array([long_axis, [-long_axis[1], long_axis[0]]])
+        want = long_axis if long_axis[0] > 0 else -long_axis
+        for start in (long_axis, -long_axis, np.array([-long_axis[1], long_axis[0]])):  # either axis, either sign
+            d = _refine_with_rectangle(q, start + rng.normal(0, 0.05, 2))
+            assert d[0] > 0 and abs(d @ want) == pytest.approx(1.0, abs=1e-3), (deg, start)

@@ -100,7 +100,7 @@ def read_las(path: Path) -> PointCloud:
             header = reader.header
             claimed = claimed_points(path, header)
             compressed = compressed or header.are_points_compressed
-            if header.are_points_compressed:
+            if header.are_points_compressed and claimed:  # no points: nothing to decode
                 _check_chunk_table(path, header)
             points = reader.read_points(claimed)
     except InputError:
