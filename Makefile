@@ -29,7 +29,7 @@ $(STAMP): pyproject.toml constraints.txt | sysdeps
 test: setup
 	$(BIN)/python -m pytest
 
-# Mutation scores of the modules that carry the data contracts (slow: ~1 h here; not in CI).
+# Mutation scores of the modules that carry the data contracts (slow: about 2 h here; not in CI).
 mutation: setup
 	$(BIN)/python -m benchmarks.mutation
 

@@ -186,3 +186,35 @@ def test_rectangle_snap_takes_the_long_side_with_positive_x():
         for start in (long_axis, -long_axis, np.array([-long_axis[1], long_axis[0]])):  # either axis, either sign
             d = _refine_with_rectangle(q, start + rng.normal(0, 0.05, 2))
             assert d[0] > 0 and abs(d @ want) == pytest.approx(1.0, abs=1e-3), (deg, start)
+
+
+def test_each_step_of_the_chain_does_its_part_alone():
+    """The ablation variants (paper Table 2) and the Y-up input, step by step, on a vehicle at
+    a known pose: what each step changes and what it leaves alone."""
+    pv = make_partial_vehicle(7, view="side", points=3000)
+    pts = pv.points + [5.0, -3.0, 0.2]
+    none, t = normalize(pts, VARIANTS["none"])
+    np.testing.assert_array_equal(none, pts)  # nothing applied
+    assert t.scale == 1.0 and not t.quarter_turn and t.theta == 0.0
+    centred, _ = normalize(pts, VARIANTS["center"])
+    np.testing.assert_allclose(centred, pts - pts.mean(axis=0), atol=1e-12)
+    oriented, t = normalize(pts, VARIANTS["orient"])
+    np.testing.assert_allclose(oriented[:, 2], centred[:, 2], atol=1e-12)  # turned about Z only
+    true = np.array([np.cos(pv.yaw), np.sin(pv.yaw)])
+    assert heading_error_deg(t, true) < 3.0
+    assert np.ptp(oriented[:, 0]) >= np.ptp(oriented[:, 1])  # length along +X
+    full, t = normalize(pts)
+    assert np.ptp(full, axis=0).max() == pytest.approx(1.0) and np.ptp(full[:, 1]) < 0.5  # Y-up, unit
+    # a Y-up input without the axis change stays Y-up; with Z-up input and no axis change Z stays up
+    yup = pts[:, [0, 2, 1]] * [1, 1, -1]
+    canon, t = normalize(yup, NormalizeConfig(input_frame="y_up"))
+    np.testing.assert_array_equal(np.asarray(t.axis), np.eye(3))
+    np.testing.assert_allclose(np.sort(np.ptp(canon, axis=0)), np.sort(np.ptp(full, axis=0)), atol=1e-3)
+    zup, t = normalize(pts, NormalizeConfig(axis_change=False))
+    np.testing.assert_array_equal(np.asarray(t.axis), np.eye(3))
+    assert np.ptp(zup[:, 2]) == pytest.approx(np.ptp(full[:, 1]), abs=1e-3)  # height stays on Z
+    with pytest.raises(ValueError, match=r"points must be \(N ≥ 3, 3\), got \(2, 3\)"):
+        normalize(pts[:2])
+    normalize(pts[:3])  # three points are enough
+    with pytest.raises(ValueError, match="points must be"):
+        normalize(pts[:, :2])
