@@ -48,7 +48,7 @@ def _copy_tracked(dest: Path) -> None:
             shutil.copy2(src, dest / name)
 
 
-def _config(module: str, tests: list[str], max_children: int) -> str:
+def _config(module: str, tests: list[str]) -> str:
     items = {
         "source_paths": ["zvec_core"],
         "only_mutate": [module],
@@ -70,7 +70,7 @@ def run_module(module: str, workdir: Path, max_children: int, show: bool) -> dic
     work.mkdir(parents=True)
     _copy_tracked(work)
     with open(work / "pyproject.toml", "a") as f:
-        f.write(_config(module, tests, max_children))
+        f.write(_config(module, tests))
     env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
     mutmut = [sys.executable, "-m", "mutmut"]
     t0 = time.perf_counter()

@@ -311,19 +311,14 @@ def _fit_dimension(las: laspy.LasData, name: str, values: np.ndarray) -> np.ndar
         target = np.dtype(np.uint8 if dim.num_bits <= 8 else np.uint16)
     else:
         target = np.dtype(dim.dtype).base
+    if not np.issubdtype(target, np.integer):
+        return values if values.dtype == target else values.astype(target)
+    bits = dim.num_bits < 8 * target.itemsize  # a field narrower than its storage type
+    lo, hi = (0, (1 << dim.num_bits) - 1) if bits else (np.iinfo(target).min, np.iinfo(target).max)
     if values.dtype == target:
-        out = values
-    elif np.issubdtype(target, np.integer):
-        lo, hi = np.iinfo(target).min, np.iinfo(target).max
-        if dim.num_bits < 8 * target.itemsize:
-            lo, hi = 0, (1 << dim.num_bits) - 1
-        finite = np.nan_to_num(values.astype(np.float64), nan=0.0)
-        out = np.clip(np.rint(finite), lo, hi).astype(target)
-    else:
-        out = values.astype(target)
-    if np.issubdtype(target, np.integer) and dim.num_bits < 8 * target.itemsize:
-        out = np.clip(out, 0, (1 << dim.num_bits) - 1).astype(target)
-    return out
+        return np.clip(values, lo, hi) if bits else values
+    finite = np.nan_to_num(values.astype(np.float64), nan=0.0)
+    return np.clip(np.rint(finite), lo, hi).astype(target)
 
 
 def _short(exc: BaseException) -> str:
