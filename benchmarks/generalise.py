@@ -93,6 +93,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--per-family", type=int, default=None)
+    ap.add_argument("--segmentation-only", action="store_true",
+                    help="the segmentation rows only (completion is scored on true labels, so "
+                    "a segmentation change leaves its rows as they were): ~2 min")
     args = ap.parse_args()
     per_family = args.per_family or (1 if args.quick else 2)
     bays = 5 if args.quick else 8
@@ -106,7 +109,7 @@ def main() -> None:
             s = segment_scene(g)
             seg[(split, scene.family)].append(s)
             seg[(split, "all")].append(s)
-            for c in complete_vehicles(g, limit):
+            for c in ([] if args.segmentation_only else complete_vehicles(g, limit)):
                 comp[(split, c["family"])].append(c)
                 comp[(split, "all")].append(c)
     print(f"second generator: {per_family} scene(s) per family and split, {bays} bays per row "
@@ -125,6 +128,8 @@ def main() -> None:
         rows.append(row)
     print(markdown_table(["scene family", "tune P / R", "tune mIoU", "tune vehicles",
                           "report P / R", "report mIoU", "report vehicles"], rows))
+    if args.segmentation_only:
+        return
     print("\n### Completion (prior, floor given) against the true surface, medians\n")
     rows = []
     bodies = sorted({f for _, f in comp if f != "all"}) + ["all"]

@@ -54,6 +54,9 @@ class BEVImage:
     pixel_of: np.ndarray  # (N,) int64 flat pixel of each point
     indptr: np.ndarray  # (H·W + 1,) int64
     indices: np.ndarray  # (N,) int64 point indices sorted by pixel
+    # (H, W) int32 points per pixel at BODY_BAND heights: a car's lower body, below its
+    # mirrors and windows (mirror and glass ghosts bridge the gap between neighbours)
+    body_count: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -93,6 +96,11 @@ def gather_csr(indptr: np.ndarray, indices: np.ndarray, rows: np.ndarray) -> np.
         return np.zeros(0, dtype=np.int64)
     offsets = np.repeat(starts - np.cumsum(counts) + counts, counts)
     return indices[offsets + np.arange(total)]
+
+
+# heights above ground of a car's lower body: above kerbs and wheel stops (≤ 0.2 m), below
+# the side mirrors (their lower edge ≥ 0.85 m on cars; vans' higher) and the windows
+BODY_BAND = (0.3, 0.85)
 
 
 def rasterize(xyz: np.ndarray, ground: Plane, *, resolution: float = 0.05,
@@ -137,12 +145,15 @@ def rasterize(xyz: np.ndarray, ground: Plane, *, resolution: float = 0.05,
     indptr = csr.indptr.astype(np.int64)
     order = csr.indices.astype(np.int64)
     count = np.diff(indptr)
+    body = np.zeros(npix, dtype=np.int32)
     hmax = np.full(npix, np.nan, dtype=np.float32)
     hmean = np.full(npix, np.nan, dtype=np.float32)
     if n:
         occupied = np.flatnonzero(count)
         hs = h[order]
         hmax[occupied] = np.maximum.reduceat(hs, indptr[occupied])
+        in_body = (hs >= BODY_BAND[0]) & (hs <= BODY_BAND[1])
+        body[occupied] = np.add.reduceat(in_body, indptr[occupied], dtype=np.int32)
         hmean[occupied] = np.bincount(pixel, weights=h, minlength=npix)[occupied] / count[occupied]
     shape = (int(height_px), int(width))
     hmax, hmean = hmax.reshape(shape), hmean.reshape(shape)
@@ -150,7 +161,7 @@ def rasterize(xyz: np.ndarray, ground: Plane, *, resolution: float = 0.05,
         rgb=pseudo_colour(hmax, band), height=hmax, mean_height=hmean,
         count=count.reshape(shape).astype(np.int32), resolution=float(resolution),
         origin_xy=lo, rotation=rot, band=tuple(band), pixel_of=pixel, indptr=indptr,
-        indices=order.astype(np.int64),
+        indices=order.astype(np.int64), body_count=body.reshape(shape),
     )
 
 

@@ -138,6 +138,10 @@ class ClassicalSegmenterConfig(_Stage):
     merge_sliver_width: float = Field(
         1.3, ge=0, description="m; two pieces both narrower than this (the two sides of a ring whose "
         "roof was not seen) may merge side by side")
+    reassign_strays: bool = Field(
+        True, description="a part of an instance that its own points do not join to the rest of it, "
+        "but do join to a neighbouring instance, goes to that neighbour (the side of a car seen "
+        "through the gap, which closing gave to the car beside it)")
     pillar_height: float = Field(
         1.85, ge=0, description="m; a pixel whose points reach this high and whose mean height is "
         "low (a column from the floor up) may be a pillar's")

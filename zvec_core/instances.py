@@ -78,20 +78,54 @@ def vehicle_confidence(stats: InstanceStats, config: FilterConfig) -> float:
 
 
 def footprint(xy: np.ndarray) -> tuple[float, float, tuple[float, float], float]:
-    """Minimum-area rectangle of 2-D points: (length, width, centre, long-axis angle °)."""
+    """Oriented footprint of 2-D points: (length, width, centre, long-axis angle °).
+
+    The minimum-area rectangle, except that from 500 points on the stray 0.2 % at either
+    end of each axis (ghost returns behind glass, noise) neither sets the extents nor the
+    orientation: the angle is the one whose trimmed box is smallest, searched in 3° steps
+    from the rectangle's angle and refined in 0.25° steps (a ghost 1 m off a car's corner
+    tilts the plain rectangle by tens of degrees and makes a 2 m × 1.8 m view 3.3 m wide).
+    """
     if len(xy) < 3:
         c = xy.mean(axis=0) if len(xy) else np.zeros(2)
         return 0.0, 0.0, (float(c[0]), float(c[1])), 0.0
     centre = xy.mean(axis=0)
     (cx, cy), (w, h), angle = cv2.minAreaRect((xy - centre).astype(np.float32))
+    if len(xy) < 500:
+        if w < h:
+            w, h, angle = h, w, angle + 90.0
+        return float(w), float(h), (float(cx + centre[0]), float(cy + centre[1])), float(angle % 180.0)
+    q = xy - centre
+    if len(q) > 1000:  # the sample chooses the angle only; extents come from every point
+        q = q[np.random.default_rng(0).choice(len(q), 1000, replace=False)]
+    lo_k, hi_k = int(0.002 * (len(q) - 1)), int(np.ceil(0.998 * (len(q) - 1)))
+
+    def trimmed(angles: np.ndarray) -> np.ndarray:
+        """(A, 2) trimmed extents along and across each angle (order statistics)."""
+        a = np.radians(angles)[:, None]
+        c, s = np.cos(a), np.sin(a)
+        uv = np.concatenate([q[None, :, 0] * c + q[None, :, 1] * s, -q[None, :, 0] * s + q[None, :, 1] * c])
+        part = np.partition(uv, (lo_k, hi_k), axis=1)
+        ext = part[:, hi_k] - part[:, lo_k]
+        return np.stack([ext[: len(angles)], ext[len(angles):]], 1)
+
+    coarse = angle + np.arange(0.0, 90.0, 3.0)
+    ext = trimmed(coarse)
+    best = coarse[int(np.argmin(ext.prod(axis=1)))]
+    fine = best + np.arange(-1.5, 1.5 + 1e-9, 0.25)
+    ext = trimmed(fine)
+    k = int(np.argmin(ext.prod(axis=1)))
+    angle = float(fine[k])
+    # the trimmed box's centre, from all the points (the sample decides only the angle)
+    a = np.radians(angle)
+    axes = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+    u = (xy - centre) @ axes.T
+    lo, hi = np.percentile(u, [0.2, 99.8], axis=0)
+    w, h = float(hi[0] - lo[0]), float(hi[1] - lo[1])
+    c = centre + ((lo + hi) / 2) @ axes
     if w < h:
         w, h, angle = h, w, angle + 90.0
-    if len(xy) >= 500:  # extents without the stray 0.2 % at either end (ghosts, noise)
-        a = np.radians(angle)
-        u = (xy - centre) @ np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-        lo, hi = np.percentile(u, [0.2, 99.8], axis=0)
-        w, h = float(hi[0] - lo[0]), float(hi[1] - lo[1])
-    return float(w), float(h), (float(cx + centre[0]), float(cy + centre[1])), float(angle % 180.0)
+    return float(w), float(h), (float(c[0]), float(c[1])), float(angle % 180.0)
 
 
 def instance_stats(xyz: np.ndarray, ground: Plane, config: FilterConfig) -> InstanceStats:
@@ -159,19 +193,21 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     out = []
     for k, (idx, score) in enumerate(split):
         stats = instance_stats(xyz[idx], ground, config)
-        reason = check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config)
+        reason = check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config, stats.yaw_deg)
         out.append(Instance(k, idx, float(score), stats, reason is None, reason,
                             vehicle_confidence(stats, config)))
     return out
 
 
-def _row_of_small_things(xy: np.ndarray, config: FilterConfig) -> str | None:
+def _row_of_small_things(xy: np.ndarray, config: FilterConfig, angle: float | None = None) -> str | None:
     """A reason if the footprint, cut across its long axis at every empty gap of 15 cm or
     more, falls into three or more pieces each narrower than ``w_min`` — motorcycles,
-    bicycles or trolleys side by side. (A car that a shadow cut in two is two long pieces.)"""
+    bicycles or trolleys side by side. (A car that a shadow cut in two is two long pieces.)
+    ``angle``: the footprint's long-axis angle, when known (else computed)."""
     if len(xy) < 3:
         return None
-    _, _, _, angle = footprint(xy)
+    if angle is None:
+        _, _, _, angle = footprint(xy)
     a = np.radians(angle)
     u = xy @ np.array([np.cos(a), np.sin(a)])
     edges = np.arange(u.min(), u.max() + 0.05, 0.05)

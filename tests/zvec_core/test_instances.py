@@ -180,3 +180,20 @@ def test_what_is_not_a_gap_beside():
     # a gap with under w_min on both sides
     assert _gap_beside(_profile(rng, (0.0, 1.0, 2000), (1.0, 1.2, 20), (1.2, 2.2, 2000)), CFG) is None
     assert _gap_beside(rng.uniform(0, 0.2, 500), CFG) is None  # too short to have one
+
+
+@pytest.mark.parametrize("angle", [0.0, 17.0, 90.0, 141.0])
+def test_a_ghost_off_a_corner_neither_tilts_nor_widens_the_footprint(angle):
+    """A 2.0 m × 1.8 m view of a car (one end) and 5 ghost returns 1 m off one corner,
+    0.1 % of the points: the plain minimum-area rectangle turns by tens of degrees to take
+    them in, and trimmed along that tilted axis the view measured 3.3 m wide (a saloon
+    rejected as two vehicles on a tune scene); the footprint's own angle search does not."""
+    rng = np.random.default_rng(4)
+    xy = rng.uniform([-1.0, -0.9], [1.0, 0.9], (5000, 2))
+    xy[:5] = [1.7, 1.6] + rng.normal(0, 0.02, (5, 2))
+    a = np.radians(angle)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    length, width, centre, yaw = footprint(xy @ rot.T + [3.0, 5.0])
+    assert length == pytest.approx(2.0, abs=0.03) and width == pytest.approx(1.8, abs=0.03)
+    assert centre == pytest.approx((3.0, 5.0), abs=0.02)
+    assert min(abs(yaw - angle % 180), 180 - abs(yaw - angle % 180)) < 0.5

@@ -211,3 +211,67 @@ def test_a_car_seen_only_at_one_end_is_rejected_saying_so(rng):
     assert reason.startswith("width 1.10 m < w_min 1.3 m (one end seen only: 1.99 m across"), reason
     side = np.c_[rng.random((3000, 2)) * [4.5, 0.5], 0.3 + rng.random(3000) * 1.2]
     assert "not vehicle-shaped" in check(instance_stats(side, FLAT, cfg), cfg)
+
+
+def _box_points(rng, n, lo, hi):
+    return lo + rng.random((n, 3)) * (np.asarray(hi, float) - lo)
+
+
+def test_the_side_of_a_car_seen_through_the_gap_stays_with_its_own_end():
+    """A van 0.7 m longer than the car beside it, 0.15 m away, roof unseen: its end and,
+    through the gap, its side — a thin line of returns along the neighbour, which closing
+    and a mirror in the gap join to the neighbour. The side goes with the van's end (its
+    lower body is one piece with it, and none with the neighbour's): the van is one
+    5.5 m instance, the neighbour holds none of it (was: the side, 1 500 points, in the
+    neighbour's instance and the van's end alone rejected as "one end seen only")."""
+    rng = np.random.default_rng(12)
+    van = np.concatenate([
+        _box_points(rng, 6000, [0.0, 0.0, 0.3], [0.12, 2.0, 1.9]),      # its end face
+        _box_points(rng, 3000, [0.0, 0.0, 1.85], [1.0, 2.0, 1.9]),      # the top just behind it
+        _box_points(rng, 5000, [0.0, 1.9, 0.3], [5.5, 2.0, 1.7]),       # its side, through the gap
+    ])
+    car = np.concatenate([
+        _box_points(rng, 9000, [0.7, 2.15, 1.35], [5.2, 3.95, 1.45]),   # bonnet, roof, boot
+        _box_points(rng, 3000, [0.7, 2.15, 0.3], [0.8, 3.95, 1.4]),     # its end face
+        _box_points(rng, 2000, [0.7, 2.15, 0.3], [5.2, 2.25, 1.4]),     # its side facing the van
+    ])
+    mirror = _box_points(rng, 300, [3.9, 2.0, 0.95], [4.1, 2.15, 1.1])  # the car's mirror in the gap
+    floor = np.c_[rng.random((20000, 2)) * [9.0, 8.0] - [1.5, 1.5], rng.normal(0, 0.005, 20000)]
+    xyz = np.concatenate([van, car, mirror, floor])
+    n_van = len(van)
+    bev = rasterize(xyz, FLAT, resolution=SegmentConfig().resolution)
+    inst = lift_and_filter(xyz, bev, get_segmenter().segment(bev), FLAT, FilterConfig())
+    holding = max(inst, key=lambda i: np.count_nonzero(i.indices < n_van))
+    assert holding.accepted, holding.reason
+    assert np.count_nonzero(holding.indices < n_van) >= 0.97 * n_van
+    assert holding.stats.length == pytest.approx(5.5, abs=0.15)
+    side = np.arange(9000, n_van)
+    for i in inst:
+        if i is not holding:
+            assert np.count_nonzero(np.isin(i.indices, side)) <= 0.02 * len(side)
+
+
+def test_a_stray_moves_to_the_instance_its_lower_body_joins_and_a_main_piece_never_moves():
+    from zvec_core.segment._classical import _reassign_strays
+
+    labels = np.zeros((30, 60), np.int32)
+    labels[5:25, 2:22] = 1   # car A
+    labels[5:25, 22:30] = 1  # … and, through the closed gap, a strip that is B's side
+    labels[5:25, 30:55] = 2  # car B
+    body = np.zeros(labels.shape, bool)
+    body[5:25, 2:20] = True   # A's lower body; a 5-pixel empty gap to the strip
+    body[5:25, 25:27] = True  # the strip …
+    body[10, 27:32] = True    # … joined to B's lower body at the corner
+    body[5:25, 32:55] = True
+    out = _reassign_strays(labels, body)
+    assert (out[5:25, 25:27] == 2).all()  # the strip went to B
+    assert (out[5:25, 2:20] == 1).all() and (out[5:25, 32:55] == 2).all()
+    # the fill beside the strip goes with it (nearer to it than to A's body), the rest stays
+    assert (out[5:25, 24] == 2).all() and (out[5:25, 21] == 1).all()
+    assert (out == 0).sum() == (labels == 0).sum()
+    # A's largest piece never moves, though it too touches B's body
+    body2 = body.copy()
+    body2[5:25, 20:25] = True  # now A's body and the strip are one piece
+    assert (_reassign_strays(labels, body2) == labels).all()
+    # nothing to do: one piece per instance
+    assert (_reassign_strays(labels, labels > 0) == labels).all()

@@ -88,8 +88,66 @@ class ClassicalSegmenter:
                 markers[p] = len(peaks) + 1 + k
         pieces = watershed(-dist, markers, mask=fg).astype(np.int32)
         labels = _merge(pieces, res, cfg)
+        if cfg.reassign_strays:
+            body = bev.body_count > 0 if bev.body_count is not None else elevated
+            labels = _reassign_strays(labels, body & ~pillars)
         labels[pillars] = 0  # closing and hull filling must not give a pillar back to a car
         return labels
+
+
+def _reassign_strays(labels: np.ndarray, body: np.ndarray) -> np.ndarray:
+    """Give each stray part of an instance to the neighbour its own returns join it to.
+
+    Closing bridges the 0.15–0.3 m between neighbours, so the side of a car seen through
+    the gap beside it — a thin line of returns, continuous with its own end at the corner
+    — can end in the instance of the car beside it. In the returns of the lower body
+    (``body``: pixels with returns at :data:`~zvec_core.bev.BODY_BAND` heights, below the
+    mirrors and the glass whose ghosts bridge the gap; not closed) the side is one piece
+    with its own end and none with its neighbour. So each connected piece of ``body`` that
+    lies in several instances is, in each instance whose own largest piece it is not,
+    given to the instance it belongs to most — only where that instance's largest piece it
+    is (the body of a car, not a fragment). An instance's largest piece never moves, so two
+    neighbours joined through their lower bodies stay as the segmenter left them."""
+    pieces, n = ndi.label(body & (labels > 0), structure=np.ones((3, 3)))
+    if n < 2:
+        return labels
+    m = int(labels.max()) + 1
+    sel = pieces > 0
+    pair = pieces[sel].astype(np.int64) * m + labels[sel]
+    keys, counts = np.unique(pair, return_counts=True)
+    piece_of, lab_of = keys // m, keys % m
+    # each label's largest piece, and each piece's label holding most of it (the last of
+    # each group when sorted by count)
+    main_piece = np.zeros(m, np.int64)
+    o = np.lexsort((counts, lab_of))
+    main_piece[lab_of[o]] = piece_of[o]
+    owner = np.zeros(n + 1, np.int64)
+    o = np.lexsort((counts, piece_of))
+    owner[piece_of[o]] = lab_of[o]
+    go = (owner[piece_of] != lab_of) & (main_piece[lab_of] != piece_of) & (main_piece[owner[piece_of]] == piece_of)
+    if not go.any():
+        return labels
+    out = labels.copy()
+    hit = np.zeros(labels.shape, bool)
+    hit[sel] = go[np.searchsorted(keys, pair)]
+    dest = np.zeros(labels.shape, np.int64)
+    dest[hit] = owner[pieces[hit]]
+    # the rest of each stray (its returns above the body band, the closing's fill) goes
+    # with it: every pixel of the instance nearer to a moved piece than to what stays
+    boxes = ndi.find_objects(labels)
+    for lab in np.unique(labels[hit]):
+        box = boxes[lab - 1]
+        region = labels[box] == lab
+        gone = hit[box] & region
+        kept = sel[box] & region & ~gone
+        if not kept.any():
+            continue
+        d_gone, (iy, ix) = ndi.distance_transform_edt(~gone, return_indices=True)
+        d_kept = ndi.distance_transform_edt(~kept)
+        take = region & (d_gone < d_kept)
+        sub = out[box]
+        sub[take] = dest[box][iy[take], ix[take]]
+    return out
 
 
 def _gap_strips(elevated: np.ndarray, closed: np.ndarray, res: float,
