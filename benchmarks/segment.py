@@ -79,10 +79,14 @@ def main() -> None:
     if not args.no_raster_timing:
         rng = np.random.default_rng(0)
         xyz = rng.random((10_000_000, 3)) * [60.0, 50.0, 2.0]
-        t0 = time.perf_counter()
-        rasterize(xyz, Plane(normal=(0.0, 0.0, 1.0), d=0.0))
-        t = time.perf_counter() - t0
-        print(f"\nrasterise 10 M points at 5 cm: {t:.2f} s (target 2 s, ratio {t / 2:.2f})")
+        times = []
+        for _ in range(3):  # this machine's single timings vary by 10–50 %: the best of three
+            t0 = time.perf_counter()
+            rasterize(xyz, Plane(normal=(0.0, 0.0, 1.0), d=0.0))
+            times.append(time.perf_counter() - t0)
+        t = min(times)
+        print(f"\nrasterise 10 M points at 5 cm: {t:.2f} s, best of 3 (target 2 s, ratio {t / 2:.2f}; "
+              f"all: {', '.join(f'{x:.2f}' for x in times)})")
 
 
 if __name__ == "__main__":

@@ -195,7 +195,10 @@ def _write_vehicle(store: ArtifactStore, out_p: Path, scan: PointCloud, inst: di
                         canonical_completed=(base / "canonical_completed.ply").as_posix(),
                         picture=picture.as_posix())
     l1, l2 = chamfer(done.xyz, canon.xyz)
-    doc.update(status="completed", reason=None, transform=json.loads(transform.model_dump_json()),
+    # a completed vehicle's reason is the completer's note, if it has one (a vehicle seen at
+    # one end only is kept as measured, and says so)
+    note = store.get_json(v["done_key"], "info.json").get("note")
+    doc.update(status="completed", reason=note, transform=json.loads(transform.model_dump_json()),
                cache=v.get("cache", "miss"),
                metrics={"n_generated": int(done.attributes["generated"].sum()),
                         "kl_vs_partial": kl_occupancy(canon.xyz, done.xyz),

@@ -202,13 +202,16 @@ def normalize_instances(store_url: str, key: str, scan_key: str, seg_key: str,
     cfg = NormalizeConfig.model_validate(config)
     with np.load(io.BytesIO(store.get_bytes(seg_key, "rows.npz"))) as z:
         rows_by_id = {iid: z[f"i{iid}"] for iid in instance_keys}
+    stats = {d["id"]: d["stats"] for d in store.get_json(seg_key, "instances.json")["instances"]}
     for iid, ikey in instance_keys.items():
         if store.verify(ikey):
             continue
         rows = rows_by_id[iid]
-        canonical, transform = normalize_mod.normalize(scan.xyz[rows], cfg)
+        view = stats[iid].get("view", "full")
+        heading = _end_view_heading(stats[iid], ground) if view == "end" else None
+        canonical, transform = normalize_mod.normalize(scan.xyz[rows], cfg, heading=heading)
         digest = hashlib.sha256(canonical.tobytes()).hexdigest()
-        meta = {"points_sha256": digest, "instance_id": iid}
+        meta = {"points_sha256": digest, "instance_id": iid, "view": view}
         if ground is not None:
             meta["ground_y"] = transform.ground_height(scan.xyz[rows], ground.normal, ground.d)
         store.put_cloud(ikey, PointCloud(canonical),
@@ -217,6 +220,21 @@ def normalize_instances(store_url: str, key: str, scan_key: str, seg_key: str,
                         meta=meta)
     store.put(key, {"keys.json": json_bytes({str(k): v for k, v in instance_keys.items()})})
     return instance_keys
+
+
+def _end_view_heading(stats: dict, ground) -> np.ndarray:
+    """The long axis of a vehicle seen at one end only, in scan coordinates: across its
+    footprint's long side (which is the end, across the vehicle), in the levelled frame."""
+    from zvec_core.bev import leveling_rotation
+
+    a = np.radians(stats["yaw_deg"] + 90.0)
+    rot = leveling_rotation(ground.normal) if ground is not None else np.eye(3)
+    return rot.T @ np.array([np.cos(a), np.sin(a), 0.0])
+
+
+# what the manifest says of a vehicle seen at one end only (nothing generated for it)
+END_VIEW_NOTE = ("one end seen only: kept as measured, nothing generated — its length, and so "
+                 "where its other end is, cannot be told from one end")
 
 
 @task(name="complete", cache_key_fn=_key, retries=2, retry_delay_seconds=5,
@@ -228,9 +246,14 @@ def complete_instance(store_url: str, key: str, canon_key: str, config: dict) ->
 
     store = ArtifactStore(store_url)
     canonical = store.get_cloud(canon_key).xyz
-    ground = store.meta(canon_key).get("ground_y")
+    meta = store.meta(canon_key)
     t0 = time.perf_counter()
-    done = complete_mod.get_completer(CompleteConfig.model_validate(config)).complete(canonical, ground=ground)
+    if meta.get("view") == "end":
+        done = complete_mod.IdentityCompleter().complete(canonical)
+        done.info = {"note": END_VIEW_NOTE}
+    else:
+        done = complete_mod.get_completer(CompleteConfig.model_validate(config)).complete(
+            canonical, ground=meta.get("ground_y"))
     seconds = time.perf_counter() - t0
     cloud = PointCloud(done.points, attributes={"generated": done.generated.astype(np.uint8),
                                                 "confidence": done.confidence.astype(np.float32),

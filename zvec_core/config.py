@@ -202,6 +202,11 @@ class FilterConfig(_Stage):
     w_max: float = Field(
         2.7, gt=0, description="m; widest allowed footprint (ours): a 2.1 m van with its mirrors is "
         "2.5 m; two cars side by side are ≥ 3.3 m")
+    end_view_min_depth: float = Field(
+        0.9, ge=0, description="m; a vehicle seen at one end only (as wide as a vehicle, shallower "
+        "than w_min) is kept from this depth on — its end face with the bonnet or rear window "
+        "behind it; shallower it is an end face alone or part of a vehicle found elsewhere. Kept "
+        "as measured: its length is unknown, so nothing is generated")
     max_aspect: float = Field(
         4.0, gt=1, description="longest allowed length / width (ours; a 6 m × 2.1 m van is 2.9)")
     elevated_height: float = Field(0.5, ge=0, description="m; a point is 'elevated' above this height")

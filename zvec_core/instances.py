@@ -41,6 +41,9 @@ class InstanceStats(BaseModel):
     yaw_deg: float  # footprint rectangle long-axis angle in the levelled frame
     elevated_fraction: float  # ρ
     z_std: float  # σ_z, m
+    # "end": seen at one end only (footprint length is across the vehicle, width its depth
+    # seen; :func:`is_end_view`); "full" otherwise
+    view: str = "full"
 
 
 @dataclass
@@ -69,8 +72,13 @@ def vehicle_confidence(stats: InstanceStats, config: FilterConfig) -> float:
     """How well an instance fits a vehicle, in [0, 1]: the weakest of its length, width and
     height memberships (full within the sizes of real cars, vans and pickups — 3.4–6.0 m
     long, 1.6–2.5 m wide with mirrors, 1.3–2 m tall in the band — falling to 0 at the
-    filter's bounds), times its elevated share (a car's points are mostly above 0.5 m)."""
+    filter's bounds), times its elevated share (a car's points are mostly above 0.5 m). A
+    vehicle seen at one end only: its across and height memberships, halved."""
     c = config
+    if stats.view == "end":  # how well its end fits one: across and height, halved (one end)
+        size = min(_ramp(stats.length, c.w_min, 1.55, 2.5, c.w_max + 1e-9),
+                   _ramp(stats.height, c.h_min, 1.3, c.h_max, c.h_max + 1e-9)) * 0.5
+        return round(size * min(1.0, stats.elevated_fraction / 0.6), 4)
     size = min(_ramp(stats.length, c.l_min, 3.2, 6.1, c.l_max + 1e-9),
                _ramp(stats.width, c.w_min, 1.55, 2.5, c.w_max + 1e-9),
                _ramp(stats.height, c.h_min, 1.3, c.h_max, c.h_max + 1e-9))
@@ -145,8 +153,21 @@ def instance_stats(xyz: np.ndarray, ground: Plane, config: FilterConfig) -> Inst
     )
 
 
+def is_end_view(stats: InstanceStats, config: FilterConfig) -> bool:
+    """A vehicle seen at one end only: its footprint as wide as a vehicle across (``length``
+    within ``w_min``–``w_max``) and between ``end_view_min_depth`` and ``w_min`` deep. The
+    scanner in the aisle sees the end of a vehicle whose roof it cannot see and whose sides
+    its neighbours hide (on the tune split and its tight variant, 13 of 309 vehicles were
+    only this; of the 13 such instances, the 9 deeper than 0.9 m were a vehicle's visible
+    part, the 4 shallower ones parts of a vehicle found in another piece)."""
+    c = config
+    return (c.end_view_min_depth <= stats.width < c.w_min
+            and c.w_min <= stats.length <= c.w_max)
+
+
 def check(stats: InstanceStats, config: FilterConfig) -> str | None:
-    """None if the instance passes Eq. 2 (+ l_min), else why not (first failure)."""
+    """None if the instance passes Eq. 2 (+ l_min and our width and shape bounds), else why
+    not (first failure). A vehicle seen at one end only (:func:`is_end_view`) passes."""
     c = config
     if stats.n_points < c.n_min:
         return f"points {stats.n_points} < n_min {c.n_min}"
@@ -158,10 +179,11 @@ def check(stats: InstanceStats, config: FilterConfig) -> str | None:
         return f"length {stats.length:.2f} m > l_max {c.l_max:g} m"
     if stats.length < c.l_min:
         return f"length {stats.length:.2f} m < l_min {c.l_min:g} m"
-    if stats.width < c.w_min:
-        if stats.width >= 0.8 and c.w_min <= stats.length <= c.w_max:  # as wide as a car, not deep
-            return (f"width {stats.width:.2f} m < w_min {c.w_min:g} m (one end seen only: "
-                    f"{stats.length:.2f} m across, {stats.width:.2f} m deep — too little to complete)")
+    if stats.width < c.w_min and not is_end_view(stats, c):
+        if stats.width >= 0.5 and c.w_min <= stats.length <= c.w_max:  # as wide as a car, shallow
+            return (f"width {stats.width:.2f} m < w_min {c.w_min:g} m (as wide as a vehicle but "
+                    f"{stats.width:.2f} m deep, under end_view_min_depth {c.end_view_min_depth:g} m: "
+                    "an end face alone or part of a vehicle)")
         return f"width {stats.width:.2f} m < w_min {c.w_min:g} m (not vehicle-shaped: a side, a wall, a row of small things)"
     if stats.width > c.w_max:
         return f"width {stats.width:.2f} m > w_max {c.w_max:g} m (wider than one vehicle)"
@@ -193,6 +215,8 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     out = []
     for k, (idx, score) in enumerate(split):
         stats = instance_stats(xyz[idx], ground, config)
+        if is_end_view(stats, config):
+            stats.view = "end"
         reason = check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config, stats.yaw_deg)
         out.append(Instance(k, idx, float(score), stats, reason is None, reason,
                             vehicle_confidence(stats, config)))

@@ -140,8 +140,8 @@ def _refine_by_sharpness(q: np.ndarray, d: np.ndarray, *, span_deg: float = 6.0,
     return -best if best[0] < 0 else best
 
 
-def normalize(points: np.ndarray, config: NormalizeConfig | None = None,
-              ) -> tuple[np.ndarray, CanonicalTransform]:
+def normalize(points: np.ndarray, config: NormalizeConfig | None = None, *,
+              heading: np.ndarray | None = None) -> tuple[np.ndarray, CanonicalTransform]:
     """Map an instance into the canonical frame.
 
     Parameters
@@ -149,6 +149,11 @@ def normalize(points: np.ndarray, config: NormalizeConfig | None = None,
     points : (N, 3) ndarray of float64
         The instance in its input frame (Z-up unless ``config.input_frame == "y_up"``).
     config : NormalizeConfig
+    heading : (3,) array, optional
+        The vehicle's long axis in the input frame, when the caller knows it better than
+        the points' extent can say: a vehicle seen at one end only is wider than it is
+        deep, and the paper's l_x ≥ l_z rule would take its width for its length. Given,
+        it replaces steps 3 and 4 (only its sign is fixed to +X; no quarter turn).
 
     Returns
     -------
@@ -167,7 +172,15 @@ def normalize(points: np.ndarray, config: NormalizeConfig | None = None,
     c = p.mean(axis=0) if cfg.center else np.zeros(3)
     p = p - c
     theta, quarter, rotation = 0.0, False, np.eye(3)
-    if cfg.orient:
+    if cfg.orient and heading is not None:
+        h = (axis @ np.asarray(heading, dtype=np.float64).reshape(3))[ground]
+        if not np.linalg.norm(h) > 1e-9:
+            raise ValueError(f"heading {heading} has no component in the ground plane")
+        d = h / np.linalg.norm(h)
+        d = -d if d[0] < 0 else d
+        theta = math.atan2(d[1], d[0])
+        rotation = _heading_rotation(theta, up)
+    elif cfg.orient:
         q = p[:, ground]
         d = _heading_pca(q)
         if cfg.refine_heading:

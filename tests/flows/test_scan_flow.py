@@ -523,3 +523,40 @@ def test_zvec_demo_end_to_end(tmp_path, capsys, monkeypatch):
     assert (out / "garage.laz").read_bytes() == scan_bytes
     again = json.loads((out / "run" / "manifest.json").read_text())
     assert all(d["cache"] == "hit" for d in again["instances"] if d["status"] == "completed")
+
+
+def test_a_vehicle_seen_at_one_end_is_kept_as_measured_with_nothing_generated(tmp_path):
+    """A car and, beside it, a van of which only the end and 1.1 m behind it were seen: both
+    are vehicles; the van is kept as measured — nothing generated, the manifest says why —
+    and its canonical frame has X along the van (its 1.1 m depth), not across its 2 m end."""
+    from flows.scan import scan_flow
+    from tasks.stages import END_VIEW_NOTE
+    from zvec_core.cloud import PointCloud
+    from zvec_core.io import write_cloud
+
+    rng = np.random.default_rng(31)
+
+    def slab(n, lo, hi):
+        return np.asarray(lo, float) + rng.random((n, 3)) * (np.asarray(hi, float) - lo)
+
+    car = np.concatenate([slab(8000, [2.0, 2.0, 1.40], [6.5, 3.8, 1.45]),  # roof/bonnet
+                          slab(3000, [2.0, 2.0, 0.3], [2.05, 3.8, 1.4]),   # its end
+                          slab(4000, [2.0, 1.95, 0.3], [6.5, 2.0, 1.4])])  # its side
+    van = np.concatenate([slab(6000, [2.0, 5.0, 0.3], [2.08, 7.0, 1.9]),   # the van's end face
+                          slab(4000, [2.0, 5.0, 1.85], [3.1, 7.0, 1.9])])  # 1.1 m of its roof
+    floor = np.c_[rng.random((40000, 2)) * [12.0, 10.0] - [1.0, 0.5], rng.normal(0, 0.004, 40000)]
+    scan = tmp_path / "end.ply"
+    write_cloud(scan, PointCloud(np.concatenate([car, van, floor])))
+    m = scan_flow(str(scan), str(tmp_path / "run"), None, str(tmp_path / "store"))
+    done = [d for d in m["instances"] if d["status"] == "completed"]
+    assert len(done) == 2, [(d["status"], d["reason"]) for d in m["instances"]]
+    end = [d for d in done if d["stats"]["view"] == "end"]
+    assert len(end) == 1
+    e, c = end[0], next(d for d in done if d is not end[0])
+    assert e["metrics"]["n_generated"] == 0 and e["reason"] == END_VIEW_NOTE
+    assert c["metrics"]["n_generated"] > 0 and c["reason"] is None and c["stats"]["view"] == "full"
+    assert 0 < e["confidence"] <= 0.5
+    canon = read_cloud(tmp_path / "run" / e["files"]["canonical_partial"]).xyz
+    ext = np.ptp(canon, axis=0)
+    assert ext[0] == pytest.approx(1.1 / 2.0, abs=0.05) and ext[2] == pytest.approx(1.0)
+    check_run(tmp_path / "run")

@@ -40,14 +40,22 @@ REASONS = [
     (dict(length=1.5, width=1.4), None, None),
     (dict(width=1.29), None, "width 1.29 m < w_min 1.3 m (not vehicle-shaped: a side, a wall, a row of small things)"),
     (dict(width=1.3), None, None),
-    (dict(width=0.8, length=2.0), None,
-     "width 0.80 m < w_min 1.3 m (one end seen only: 2.00 m across, 0.80 m deep — too little to complete)"),
-    (dict(width=0.79, length=2.0), None,
-     "width 0.79 m < w_min 1.3 m (not vehicle-shaped: a side, a wall, a row of small things)"),
+    # as wide as a vehicle across: an end view from 0.9 m deep (kept), shallower rejected
+    (dict(width=0.9, length=2.0), None, None),
+    (dict(width=0.89, length=2.0), None,
+     "width 0.89 m < w_min 1.3 m (as wide as a vehicle but 0.89 m deep, under end_view_min_depth 0.9 m: "
+     "an end face alone or part of a vehicle)"),
+    (dict(width=0.5, length=1.5), None,
+     "width 0.50 m < w_min 1.3 m (as wide as a vehicle but 0.50 m deep, under end_view_min_depth 0.9 m: "
+     "an end face alone or part of a vehicle)"),
+    (dict(width=0.49, length=2.0), None,
+     "width 0.49 m < w_min 1.3 m (not vehicle-shaped: a side, a wall, a row of small things)"),
     (dict(width=1.0, length=2.71), None,
      "width 1.00 m < w_min 1.3 m (not vehicle-shaped: a side, a wall, a row of small things)"),
-    (dict(width=1.0, length=2.7), None,
-     "width 1.00 m < w_min 1.3 m (one end seen only: 2.70 m across, 1.00 m deep — too little to complete)"),
+    (dict(width=1.0, length=2.7), None, None),
+    (dict(width=1.0, length=2.0), dict(end_view_min_depth=1.05),
+     "width 1.00 m < w_min 1.3 m (as wide as a vehicle but 1.00 m deep, under end_view_min_depth 1.05 m: "
+     "an end face alone or part of a vehicle)"),
     (dict(width=2.71), None, "width 2.71 m > w_max 2.7 m (wider than one vehicle)"),
     (dict(width=2.7), None, None),
     (dict(length=6.0, width=1.4), dict(max_aspect=4.0), "length / width 4.3 > 4"),
@@ -73,6 +81,11 @@ def test_ramps_and_confidence():
     assert [_ramp(x, 1, 2, 4, 5) for x in (0.5, 1, 1.5, 2, 3, 4, 4.5, 5, 6)] == [0, 0, 0.5, 1, 1, 1, 0.5, 0, 0]
     assert vehicle_confidence(_stats(), CFG) == 1.0
     assert vehicle_confidence(_stats(elevated_fraction=0.3), CFG) == 0.5  # ρ / 0.6
+    # an end view: across and height memberships, halved (its length is not a vehicle's)
+    end = _stats(length=2.0, width=1.1).model_copy(update={"view": "end"})
+    assert vehicle_confidence(end, CFG) == 0.5
+    assert vehicle_confidence(end.model_copy(update={"length": 1.425}), CFG) == 0.25
+    assert vehicle_confidence(end.model_copy(update={"height": 1.275}), CFG) == 0.25
     # the weakest membership: length 2.35 m is half-way up from l_min 1.5 to 3.2
     assert vehicle_confidence(_stats(length=2.35), CFG) == pytest.approx(0.5)
     assert vehicle_confidence(_stats(width=2.6), CFG) == pytest.approx(0.5)  # half-way down to w_max

@@ -218,3 +218,24 @@ def test_each_step_of_the_chain_does_its_part_alone():
     normalize(pts[:3])  # three points are enough
     with pytest.raises(ValueError, match="points must be"):
         normalize(pts[:, :2])
+
+
+def test_a_given_heading_replaces_the_heading_rules_and_inverts_exactly(rng):
+    """A vehicle seen at one end only is 2 m across and 1.1 m deep: the paper's l_x ≥ l_z
+    rule would take its width for its length; given its long axis, the canonical X is that
+    axis (sign to +X, no quarter turn), and the inverse is still exact."""
+    end = rng.random((2000, 3)) * [2.0, 1.1, 1.5]  # across x, deep y (Z-up)
+    a = np.radians(30.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    pts = end @ rot.T + [5.0, -2.0, 0.3]
+    along = rot @ np.array([0.0, -1.0, 0.0])  # the vehicle's length axis, either sign
+    can, t = normalize(pts, heading=along)
+    assert not t.quarter_turn
+    ext = np.ptp(can, axis=0)
+    # X (along the vehicle) is the 1.1 m depth, Z (across) the 2 m: ratios of the unit frame
+    assert ext[0] == pytest.approx(1.1 / 2.0, abs=0.01) and ext[2] == pytest.approx(1.0, abs=1e-9)
+    assert np.allclose(t.inverse(can), pts, atol=1e-9)
+    plain, t0 = normalize(pts)
+    assert np.ptp(plain, axis=0)[0] == pytest.approx(1.0)  # without it, X is the 2 m width
+    with pytest.raises(ValueError, match="no component in the ground plane"):
+        normalize(pts, heading=np.array([0.0, 0.0, 1.0]))

@@ -88,7 +88,8 @@ def test_every_accepted_instance_is_vehicle_shaped_on_a_hard_level():
     label = g.label[cleaned.index]
     for i in inst:
         if i.accepted:
-            assert 1.3 <= i.stats.width <= 2.7 and 0 < i.confidence <= 1, i.stats
+            across = i.stats.length if i.stats.view == "end" else i.stats.width
+            assert 1.3 <= across <= 2.7 and 0 < i.confidence <= 1, i.stats
             assert np.mean(label[i.indices] >= 0) > 0.5  # not mostly background
 
 
@@ -202,15 +203,34 @@ def test_a_van_whose_roof_was_not_seen_is_one_instance(sides):
     assert accepted[0].stats.width == pytest.approx(2.1, abs=0.15)
 
 
-def test_a_car_seen_only_at_one_end_is_rejected_saying_so(rng):
-    """The end of a car (2.0 m across) and 1.1 m of its sides: too little to complete —
-    completing it would take the end for the car's length — and the manifest says why."""
+def test_a_car_seen_only_at_one_end_is_kept_as_an_end_view(rng):
+    """The end of a car (2.0 m across) and 1.1 m of its bonnet: a vehicle, its length
+    unknown — accepted as an end view (kept as measured, nothing generated; the flow test
+    checks that), its confidence halved. Shallower than 0.9 m it is an end face alone or
+    part of a vehicle found in another piece, and is rejected saying so; one side of a car
+    is not vehicle-shaped."""
+    from zvec_core.instances import is_end_view
+
     cfg = FilterConfig()
     end = np.c_[rng.random((5000, 2)) * [1.1, 2.0], 0.3 + rng.random(5000) * 1.2]
-    reason = check(instance_stats(end, FLAT, cfg), cfg)
-    assert reason.startswith("width 1.10 m < w_min 1.3 m (one end seen only: 1.99 m across"), reason
+    st = instance_stats(end, FLAT, cfg)
+    assert is_end_view(st, cfg) and check(st, cfg) is None
+    xyz = np.concatenate([np.c_[end[:, :2] + 3.0, end[:, 2]],
+                          np.c_[rng.random((20000, 2)) * 8.0, rng.normal(0, 0.005, 20000)]])
+    bev = rasterize(xyz, FLAT, resolution=SegmentConfig().resolution)
+    inst = [i for i in lift_and_filter(xyz, bev, get_segmenter().segment(bev), FLAT, cfg) if i.accepted]
+    assert len(inst) == 1 and inst[0].stats.view == "end"
+    assert 0.3 < inst[0].confidence <= 0.5  # an end fits one well, but it is one end
+    shallow = np.c_[rng.random((5000, 2)) * [0.8, 2.0], 0.3 + rng.random(5000) * 1.2]
+    st = instance_stats(shallow, FLAT, cfg)
+    assert not is_end_view(st, cfg) and st.view == "full"
+    assert check(st, cfg).startswith("width 0.80 m < w_min 1.3 m (as wide as a vehicle but 0.80 m deep, "
+                                     "under end_view_min_depth 0.9 m"), check(st, cfg)
     side = np.c_[rng.random((3000, 2)) * [4.5, 0.5], 0.3 + rng.random(3000) * 1.2]
     assert "not vehicle-shaped" in check(instance_stats(side, FLAT, cfg), cfg)
+    assert not is_end_view(instance_stats(side, FLAT, cfg), cfg)
+    wide = np.c_[rng.random((5000, 2)) * [1.1, 2.9], 0.3 + rng.random(5000) * 1.2]  # two ends side by side
+    assert not is_end_view(instance_stats(wide, FLAT, cfg), cfg)
 
 
 def _box_points(rng, n, lo, hi):
