@@ -351,6 +351,8 @@ def _scan(scan: str, out: str, cfg: RunConfig, store: str, redo=None) -> dict:
         input_doc = {"path": str(scan), "sha256": file_sha256(scan), "format": format_of(scan)}
         scan_key, _ = _run(load_scan, st, input_doc["sha256"], str(scan))
         input_doc["points"] = st.meta(scan_key)["points"]
+        # points the reader dropped (a NaN or infinite coordinate), counted, not hidden
+        input_doc["dropped_non_finite"] = st.meta(scan_key).get("dropped_non_finite", 0)
     with stage("preprocess", scan):
         pre_key, _ = _run(preprocess_scan, st, stage_key("preprocess", conf["preprocess"], scan_key),
                           scan_key, conf["preprocess"])

@@ -126,9 +126,28 @@ def load_scan(store_url: str, key: str, path: str) -> str:
     store = ArtifactStore(store_url)
     t0 = time.perf_counter()
     cloud = read_cloud(path)
+    check_extent(cloud, path)
     store.put_cloud(key, cloud, meta={"path": str(path), "points": len(cloud),
+                                      "dropped_non_finite": int(cloud.meta.get("dropped_non_finite", 0)),
                                       "format": format_of(path), "seconds": time.perf_counter() - t0})
     return key
+
+
+# the widest scan a run takes: a garage level is well under 1 km across; 10 km at 5 cm is a
+# 200 000-pixel-wide bird's-eye view — a scan wider is in the wrong unit or has a stray point
+MAX_EXTENT_M = 10_000.0
+
+
+def check_extent(cloud, path) -> None:
+    """Refuse a scan wider than :data:`MAX_EXTENT_M` (an InputError naming the file) before
+    any stage allocates a raster for it."""
+    from zvec_core.errors import InputError
+
+    span = np.ptp(cloud.xyz, axis=0) if len(cloud) else np.zeros(3)
+    if float(span.max()) > MAX_EXTENT_M:
+        raise InputError(
+            f"the points span {span[0]:.3g} × {span[1]:.3g} × {span[2]:.3g} m, wider than any "
+            f"garage ({MAX_EXTENT_M:,.0f} m at most): wrong units, or stray points far away?", path)
 
 
 @task(name="preprocess", cache_key_fn=_key)

@@ -92,6 +92,7 @@ def info(
         "attributes": attrs,
         "crs": cloud.meta.get("crs"),
         "read_seconds": round(seconds, 3),
+        "dropped_non_finite": int(cloud.meta.get("dropped_non_finite", 0)),
     }
     if las:
         summary["las"] = {k: v for k, v in las.items() if k not in ("vlrs", "evlrs")}
@@ -103,6 +104,8 @@ def info(
     head = Table(title=f"{file}", show_header=False, title_justify="left")
     head.add_row("format", str(summary["format"]))
     head.add_row("points", f"{len(cloud):,}")
+    if summary["dropped_non_finite"]:
+        head.add_row("dropped", f"{summary['dropped_non_finite']:,} with NaN or infinite coordinates")
     for axis, a, b in zip("xyz", lo, hi):
         head.add_row(f"{axis} range", f"{a:.3f} … {b:.3f}  ({b - a:.3f} m)")
     head.add_row("local origin", ", ".join(f"{v:.3f}" for v in cloud.origin))

@@ -280,3 +280,15 @@ def test_config_show_and_models_status(capsys, tmp_path, monkeypatch):
     assert "facebook/sam3" in stdout
     code, _, stderr = run_main(["models", "fetch", "gpt"], capsys)
     assert code == 2 and "unknown model 'gpt'; known: sam3" in stderr
+
+
+def test_info_counts_the_points_it_dropped(tmp_path):
+    path = tmp_path / "nan.ply"
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 5\nproperty double x\nproperty double y\n"
+                    "property double z\nend_header\n1 2 3\nnan 2 3\n4 5 6\n7 inf 9\n1 1 1\n")
+    result = runner.invoke(app, ["info", str(path)])
+    assert result.exit_code == 0
+    assert re.search(r"points\s+│ 3 ", result.output)
+    assert re.search(r"dropped\s+│ 2 with NaN or infinite coordinates", result.output)
+    result = runner.invoke(app, ["info", str(path), "--json"])
+    assert json.loads(result.output)["dropped_non_finite"] == 2

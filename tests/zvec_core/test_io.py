@@ -279,7 +279,7 @@ def _corpus(tmp_path, rng):
     parquet_path.unlink()
     nan_ply = "ply\nformat ascii 1.0\nelement vertex 10\nproperty double x\n" \
               "property double y\nproperty double z\nend_header\n" + \
-              "".join(f"{'nan' if i < 3 else i} {i} {'inf' if i == 9 else i}\n" for i in range(10))
+              "".join(f"{'nan' if i < 3 else i} {i} {'inf' if i >= 3 else i}\n" for i in range(10))
     empty_las = laspy.LasData(laspy.LasHeader(point_format=6, version="1.4"))
     empty_las.x = np.zeros(0)
     empty_path = tmp_path / "empty.las"
@@ -306,7 +306,8 @@ def _corpus(tmp_path, rng):
          b"property float y\nproperty float z\nend_header\n1 2 3\n4 5 6\n",
          CorruptFileError, "claims 5 vertices but the file holds only 2"),
         ("zero.ply", _ply_binary(0, 0), EmptyCloudError, "zero points"),
-        ("nan.ply", nan_ply.encode(), InvalidCoordinatesError, "4 of 10 points have NaN or infinite"),
+        ("allnan.ply", nan_ply.encode(),
+         InvalidCoordinatesError, "all 10 points have NaN or infinite coordinates"),
         ("magic.pcd", b"HELLO world\n", CorruptFileError, "not a PCD file"),
         ("short.pcd", pcd_head + np.zeros((4, 3), np.float32).tobytes(), CorruptFileError,
          "claims 10 points but the file holds only 4"),
@@ -326,6 +327,23 @@ def test_malformed_corpus_gives_clear_errors(tmp_path, rng):
         text = str(info.value)
         assert text.startswith(str(path) + ": "), text  # names the file
         assert "\n" not in text, text  # one line
+
+
+def test_points_with_nan_or_inf_are_dropped_counted_and_the_rest_renumbered(tmp_path):
+    """4 of 10 points with a NaN or infinite coordinate: the other 6 are read, with their
+    attributes, renumbered from 0 (stages address the scan by row), the 4 counted."""
+    rows = "".join(f"{'nan' if i < 3 else i} {i} {'inf' if i == 9 else i} {10 * i}\n" for i in range(10))
+    path = tmp_path / "nan.ply"
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 10\nproperty double x\nproperty double y\n"
+                    "property double z\nproperty int intensity\nend_header\n" + rows)
+    cloud = read_cloud(path)
+    assert len(cloud) == 6 and cloud.meta["dropped_non_finite"] == 4
+    assert np.array_equal(cloud.world[:, 1], [3, 4, 5, 6, 7, 8])
+    assert np.array_equal(cloud.attributes["intensity"], [30, 40, 50, 60, 70, 80])
+    assert np.array_equal(cloud.index, np.arange(6))
+    ok = tmp_path / "ok.ply"
+    write_cloud(ok, PointCloud(np.eye(3)))
+    assert "dropped_non_finite" not in read_cloud(ok).meta
 
 
 def test_missing_directory_and_unreadable(tmp_path, monkeypatch):

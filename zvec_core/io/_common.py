@@ -45,16 +45,24 @@ def read_head(path: Path, n: int) -> bytes:
 
 
 def validate_cloud(cloud: PointCloud, path: Path) -> PointCloud:
-    """Reject clouds with zero points or with NaN/inf coordinates, naming the file."""
+    """Reject clouds with zero points or with no finite point, naming the file; drop the
+    points with a NaN or infinite coordinate from the others, and count them in
+    ``meta["dropped_non_finite"]`` (a run's manifest reports it). The kept points are
+    renumbered from 0 (``index``): downstream stages address the scan by row."""
     n = len(cloud)
     if n == 0:
         raise EmptyCloudError("the file holds zero points", path)
     bad = ~np.isfinite(cloud.xyz).all(axis=1)
     n_bad = int(np.count_nonzero(bad))
-    if n_bad:
+    if n_bad == n:
         raise InvalidCoordinatesError(
-            f"{n_bad} of {n} points have NaN or infinite coordinates", path
+            f"all {n} points have NaN or infinite coordinates", path
         )
+    if n_bad:
+        keep = ~bad
+        cloud = PointCloud(cloud.xyz[keep], origin=cloud.origin,
+                           attributes={k: v[keep] for k, v in cloud.attributes.items()},
+                           meta={**cloud.meta, "dropped_non_finite": n_bad})
     return cloud
 
 
