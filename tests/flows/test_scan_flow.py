@@ -182,6 +182,19 @@ def test_gpu_pool_fanout_through_a_served_deployment(garage, tmp_path):
     finally:
         server.terminate()
         server.wait(timeout=30)
+    # the same outputs as completing in-process, each from an empty store (determinism
+    # across the fan-out paths), the manifest alike but for timings and the fan-out named
+    local = scan_flow(str(scan), str(tmp_path / "local"), None, str(tmp_path / "store-local"))
+    assert local["summary"]["completed"] == m["summary"]["completed"]
+    f1, f2 = _files(tmp_path / "run"), _files(tmp_path / "local")
+    f1.pop(".zvec-outputs.json"), f2.pop(".zvec-outputs.json")  # its key holds the config
+    assert f1 == f2
+    a = _manifest_without_timings(tmp_path / "run", tmp_path / "run", tmp_path / "store")
+    b = _manifest_without_timings(tmp_path / "local", tmp_path / "local", tmp_path / "store-local")
+    for doc in (a, b):
+        doc["stages"]["complete"].pop("fanout")
+        doc["config"].pop("fanout", None), doc["config"].pop("gpu_batches", None)
+    assert a == b
 
 
 def test_zvec_run_command(garage, tmp_path, capsys):
@@ -560,3 +573,118 @@ def test_a_vehicle_seen_at_one_end_is_kept_as_measured_with_nothing_generated(tm
     ext = np.ptp(canon, axis=0)
     assert ext[0] == pytest.approx(1.1 / 2.0, abs=0.05) and ext[2] == pytest.approx(1.0)
     check_run(tmp_path / "run")
+
+
+def _artifacts_with(store: Path, name: str) -> list[Path]:
+    """The artifact folders of the store holding a file ``name`` (which stage made them)."""
+    return sorted(p.parent for p in store.glob(f"*/*/{name}"))
+
+
+def test_damaged_or_deleted_artifacts_of_every_stage_are_detected_and_recomputed(garage, tmp_path):
+    """Behind Prefect's cache records: the loaded scan truncated, the preprocessed cloud with
+    one byte altered, the segmentation's rows deleted, one vehicle's canonical artifact
+    deleted whole and one completion truncated. The rerun finds each by its checksum (or its
+    absence), recomputes it, and writes byte-identical outputs; afterwards every artifact in
+    the store verifies."""
+    from flows.scan import scan_flow
+    from zvec_core.store import ArtifactStore
+
+    _, scan = garage
+    store = tmp_path / "store"
+    scan_flow(str(scan), str(tmp_path / "r1"), None, str(store))
+    loaded = [p for p in _artifacts_with(store, "cloud.parquet") if "format" in
+              json.loads((p / "_artifact.json").read_text())["meta"]]
+    pre = _artifacts_with(store, "record.json")
+    seg = _artifacts_with(store, "instances.json")
+    canon = _artifacts_with(store, "transform.json")
+    done = _artifacts_with(store, "info.json")
+    assert len(loaded) == len(pre) == len(seg) == 1 and len(canon) == len(done) >= 5
+    data = (loaded[0] / "cloud.parquet").read_bytes()
+    (loaded[0] / "cloud.parquet").write_bytes(data[: len(data) // 3])
+    data = bytearray((pre[0] / "cloud.parquet").read_bytes())
+    data[len(data) // 2] ^= 0x40
+    (pre[0] / "cloud.parquet").write_bytes(bytes(data))
+    (seg[0] / "rows.npz").unlink()
+    import shutil
+
+    shutil.rmtree(canon[0])
+    data = (done[1] / "cloud.parquet").read_bytes()
+    (done[1] / "cloud.parquet").write_bytes(data[:100])
+    m2 = scan_flow(str(scan), str(tmp_path / "r2"), None, str(store))
+    assert m2["summary"]["failed"] == 0
+    assert _files(tmp_path / "r1") == _files(tmp_path / "r2")
+    st = ArtifactStore(str(store))
+    for folder in (p for p in store.glob("*/*") if p.is_dir()):
+        assert st.verify(folder.name), folder
+
+
+def test_an_artifact_of_an_older_stage_code_version_is_not_used(garage, tmp_path, monkeypatch):
+    """The segment stage's code changes (its code version, the hash of the modules it runs,
+    is part of its key and so of every key made from its output): the rerun keeps the
+    preprocessed cloud, makes a new segmentation and new canonical vehicles — never the
+    older ones. A completion is keyed by its canonical points and the completer's own code,
+    so where the new segmentation gives a vehicle the same points its completion is reused."""
+    from flows.scan import scan_flow
+    from tasks import stages
+
+    _, scan = garage
+    store = tmp_path / "store"
+    m1 = scan_flow(str(scan), str(tmp_path / "r1"), None, str(store))
+    before = {n: _artifacts_with(store, n) for n in ("record.json", "instances.json", "transform.json",
+                                                     "info.json")}
+    real = stages.code_version
+
+    def newer_segment(*modules):
+        v = real(*modules)
+        return v + "+1" if "zvec_core.segment" in {m.__name__ for m in modules} else v
+
+    monkeypatch.setattr(stages, "code_version", newer_segment)
+    m2 = scan_flow(str(scan), str(tmp_path / "r2"), None, str(store))
+    after = {n: _artifacts_with(store, n) for n in before}
+    assert after["record.json"] == before["record.json"]  # preprocessing reused
+    assert len(after["instances.json"]) == 2  # a second segmentation
+    n = m1["summary"]["completed"]
+    assert len(after["transform.json"]) == 2 * n  # every vehicle normalised again, new keys
+    assert after["info.json"] == before["info.json"]  # the same points: the same completions
+    assert m2["summary"]["completed"] == n
+    f1, f2 = _files(tmp_path / "r1"), _files(tmp_path / "r2")
+    assert f1.pop(".zvec-outputs.json") != f2.pop(".zvec-outputs.json")  # made from other keys …
+    assert f1 == f2  # … the same files
+
+
+def _manifest_without_timings(run: Path, *paths: Path) -> dict:
+    """The manifest with every timing removed and the run's own folders named alike."""
+    text = (run / "manifest.json").read_text()
+    for k, p in enumerate(paths):
+        text = text.replace(str(p), f"<path{k}>")
+
+    def strip(x):
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items() if "seconds" not in k and k != "started"}
+        if isinstance(x, list):
+            return [strip(v) for v in x]
+        return x
+
+    return strip(json.loads(text))
+
+
+def test_same_input_same_output_from_scratch_with_one_or_two_worker_threads(garage, tmp_path):
+    """Two runs of the scan, each from an empty store (nothing cached), completing the
+    vehicles with one worker thread and with two: byte-identical scene, instance files,
+    pictures and report inputs, and the same manifest but for its timings."""
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    from flows.scan import scan_flow
+
+    _, scan = garage
+    runs = []
+    for workers in (1, 2):
+        run, store = tmp_path / f"run{workers}", tmp_path / f"store{workers}"
+        flow = scan_flow.with_options(task_runner=ThreadPoolTaskRunner(max_workers=workers))
+        m = flow(str(scan), str(run), None, str(store))
+        assert m["summary"]["completed"] >= 5
+        assert all(d["cache"] == "miss" for d in m["instances"] if d["status"] == "completed")
+        runs.append((run, store))
+    (r1, s1), (r2, s2) = runs
+    assert _files(r1) == _files(r2)
+    assert _manifest_without_timings(r1, r1, s1) == _manifest_without_timings(r2, r2, s2)
