@@ -1,0 +1,107 @@
+"""Runs at the same time (issue 20): two runs of one scan against one store, in threads and
+in separate processes, both finish with the same outputs and leave the store whole; two
+runs into the same OUT never interleave — the second is refused, in one line."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+from tests.contract import check_run
+from zvec_core.store import ArtifactStore
+from zvec_core.synth import GarageConfig, make_garage, save_scan
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def scan(tmp_path_factory):
+    g = make_garage(GarageConfig(seed=11, size=(16.0, 12.0), cars=4, points=300_000,
+                                 surface_density=20))
+    return save_scan(g, tmp_path_factory.mktemp("garage") / "g.laz")["scan"]
+
+
+def _files(run: Path) -> dict[str, bytes]:
+    return {p.relative_to(run).as_posix(): p.read_bytes() for p in sorted(run.rglob("*"))
+            if p.is_file() and p.name not in ("manifest.json", "report.html")}
+
+
+def _store_whole(store: Path) -> int:
+    """Every artifact complete and matching its checksums, no temporary left; their number."""
+    st = ArtifactStore(str(store))
+    folders = [p for p in store.glob("*/*") if p.is_dir()]
+    assert not [p for p in store.rglob("*") if ".tmp" in p.name]
+    for folder in folders:
+        assert st.verify(folder.name), folder
+    return len(folders)
+
+
+def _env() -> dict:
+    from prefect.settings import PREFECT_API_URL
+
+    return {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value(), "PYTHONPATH": str(ROOT)}
+
+
+def _zvec(args) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "zvec_core.cli", *args], env=_env(), cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_two_runs_in_threads_share_one_store(scan, tmp_path):
+    from flows.scan import scan_flow
+
+    store = tmp_path / "store"
+
+    def one(name):
+        return scan_flow(str(scan), str(tmp_path / name), None, str(store))
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        m1, m2 = pool.map(one, ["a", "b"])
+    assert m1["summary"]["completed"] == m2["summary"]["completed"] >= 3
+    assert m1["summary"]["failed"] == m2["summary"]["failed"] == 0
+    assert _files(tmp_path / "a") == _files(tmp_path / "b")
+    n = _store_whole(store)
+    # one artifact per stage and vehicle, not two: the runs shared them (the scan, its
+    # preprocessing and segmentation; the normalize batch; each vehicle's canonical and
+    # completed clouds; the run directory's files)
+    assert n == 3 + 1 + 2 * m1["summary"]["completed"] + 1, n
+    check_run(tmp_path / "a"), check_run(tmp_path / "b")
+
+
+def test_two_processes_share_one_store_and_a_second_run_into_the_same_out_is_refused(scan, tmp_path):
+    store = tmp_path / "store"
+    a = _zvec(["run", str(scan), "--out", str(tmp_path / "a"), "--store", str(store)])
+    b = _zvec(["run", str(scan), "--out", str(tmp_path / "b"), "--store", str(store)])
+    out_a, err_a = a.communicate(timeout=600)
+    out_b, err_b = b.communicate(timeout=600)
+    assert a.returncode == 0 and b.returncode == 0, (err_a, err_b)
+    assert _files(tmp_path / "a") == _files(tmp_path / "b")
+    _store_whole(store)
+    # two runs into one OUT: the second, started while the first holds OUT's lock, is
+    # refused in one line before it writes anything; OUT ends as the first's whole run
+    import time
+
+    from zvec_core.runlock import holder
+
+    c = _zvec(["run", str(scan), "--out", str(tmp_path / "c"), "--store", str(tmp_path / "s2")])
+    t0 = time.monotonic()
+    while holder(tmp_path / "c") is None and c.poll() is None and time.monotonic() - t0 < 120:
+        time.sleep(0.05)
+    assert holder(tmp_path / "c") is not None, "the first run never took the lock"
+    d = _zvec(["run", str(scan), "--out", str(tmp_path / "c"), "--store", str(tmp_path / "s3")])
+    out_d, err_d = d.communicate(timeout=600)
+    out_c, err_c = c.communicate(timeout=600)
+    assert c.returncode == 0, err_c
+    assert d.returncode == 2 and "Traceback" not in out_d + err_d
+    lines = err_d.strip().splitlines()
+    assert len(lines) == 1 and "in use by another run" in lines[0], err_d
+    assert not (tmp_path / "s3").exists()  # refused before its store was touched
+    check_run(tmp_path / "c")
+    assert _files(tmp_path / "c") == _files(tmp_path / "a")
+    assert json.loads((tmp_path / "c" / "manifest.json").read_text())["summary"]["failed"] == 0
