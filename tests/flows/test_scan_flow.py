@@ -26,22 +26,42 @@ def garage(tmp_path_factory):
     return g, save_scan(g, d / "g.laz")["scan"]
 
 
+@pytest.fixture(scope="module")
+def reference(garage, tmp_path_factory):
+    """One uncached run of the garage (two worker threads), for the tests that read a
+    finished run or start from its store — they copy the store before changing anything:
+    (manifest, run directory, store)."""
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    from flows.scan import scan_flow
+
+    d = tmp_path_factory.mktemp("reference")
+    flow = scan_flow.with_options(task_runner=ThreadPoolTaskRunner(max_workers=2))
+    m = flow(str(garage[1]), str(d / "run"), None, str(d / "store"))
+    return m, d / "run", d / "store"
+
+
+def _copied_store(reference, tmp_path: Path) -> Path:
+    import shutil
+
+    return Path(shutil.copytree(reference[2], tmp_path / "store"))
+
+
 def _files(run: Path) -> dict[str, bytes]:
     return {p.relative_to(run).as_posix(): p.read_bytes() for p in sorted(run.rglob("*"))
             if p.is_file() and p.name not in ("manifest.json", "report.html")}
 
 
-def test_end_to_end_then_all_cached_and_identical(garage, tmp_path):
+def test_end_to_end_then_all_cached_and_identical(garage, reference, tmp_path):
     from flows.scan import scan_flow
 
     g, scan = garage
-    store = str(tmp_path / "store")
-    m1 = scan_flow(str(scan), str(tmp_path / "run1"), None, store)
+    m1, run1, _ = reference
+    store = str(_copied_store(reference, tmp_path))
     s = m1["summary"]
     assert s["completed"] >= 5 and s["failed"] == 0
     assert all(d["cache"] == "miss" for d in m1["instances"] if d["status"] == "completed")
     assert sum(d["status"] == "completed" for d in m1["instances"]) >= 5
-    run1 = tmp_path / "run1"
     check_run(run1)
     scene = read_cloud(run1 / "scene_completed.laz")
     assert {"instance_id", "completed"} <= set(scene.attributes)
@@ -116,12 +136,12 @@ def test_failed_vehicle_fails_alone_and_rerun_redoes_only_it(garage, tmp_path, m
     assert n_first >= 5  # every vehicle was attempted in the first run
 
 
-def test_damaged_cache_is_recomputed(garage, tmp_path):
+def test_damaged_cache_is_recomputed(garage, reference, tmp_path):
     from flows.scan import scan_flow
 
     _, scan = garage
-    store = tmp_path / "store"
-    m1 = scan_flow(str(scan), str(tmp_path / "r1"), None, str(store))
+    store = _copied_store(reference, tmp_path)
+    m1 = reference[0]
     done = [p for p in store.glob("*/*/cloud.parquet") if (p.parent / "info.json").is_file()]
     victim = done[0]
     victim.write_bytes(b"garbage")  # a corrupt completion artifact
@@ -152,7 +172,7 @@ def _serve_complete_vehicles(env: dict, limit: int) -> subprocess.Popen:
     return server
 
 
-def test_gpu_pool_fanout_through_a_served_deployment(garage, tmp_path):
+def test_gpu_pool_fanout_through_a_served_deployment(garage, reference, tmp_path):
     """``fanout = "gpu-pool"``: ``gpu_batches`` complete-vehicles deployment runs, each a
     batch of vehicles in one process, served here on CPU by ``flow.serve`` in a subprocess
     against the test server."""
@@ -184,13 +204,13 @@ def test_gpu_pool_fanout_through_a_served_deployment(garage, tmp_path):
         server.wait(timeout=30)
     # the same outputs as completing in-process, each from an empty store (determinism
     # across the fan-out paths), the manifest alike but for timings and the fan-out named
-    local = scan_flow(str(scan), str(tmp_path / "local"), None, str(tmp_path / "store-local"))
+    local, local_run, local_store = reference
     assert local["summary"]["completed"] == m["summary"]["completed"]
-    f1, f2 = _files(tmp_path / "run"), _files(tmp_path / "local")
+    f1, f2 = _files(tmp_path / "run"), _files(local_run)
     f1.pop(".zvec-outputs.json"), f2.pop(".zvec-outputs.json")  # its key holds the config
     assert f1 == f2
     a = _manifest_without_timings(tmp_path / "run", tmp_path / "run", tmp_path / "store")
-    b = _manifest_without_timings(tmp_path / "local", tmp_path / "local", tmp_path / "store-local")
+    b = _manifest_without_timings(local_run, local_run, local_store)
     for doc in (a, b):
         doc["stages"]["complete"].pop("fanout")
         doc["config"].pop("fanout", None), doc["config"].pop("gpu_batches", None)
@@ -443,7 +463,7 @@ def test_ui_retry_of_a_failed_child_run_then_the_scan_takes_its_results(garage, 
         server.wait(timeout=30)
 
 
-def test_generated_points_lie_on_their_vehicles_and_stand_on_the_floor(garage, tmp_path):
+def test_generated_points_lie_on_their_vehicles_and_stand_on_the_floor(garage, reference):
     """What counts and cache flags cannot show: the restored completions are in scene
     coordinates, on the vehicle they complete (its true surface) and not below the floor
     (a restore step that skipped the inverse transform would leave them in a unit box at
@@ -453,8 +473,7 @@ def test_generated_points_lie_on_their_vehicles_and_stand_on_the_floor(garage, t
     from flows.scan import scan_flow
 
     g, scan = garage
-    run = tmp_path / "run"
-    m = scan_flow(str(scan), str(run), None, str(tmp_path / "store"))
+    m, run, _ = reference
     scene = read_cloud(run / "scene_completed.laz")
     local = scene.world - g.cloud.origin  # the generator's frame
     done = [d for d in m["instances"] if d["status"] == "completed"]
@@ -580,7 +599,7 @@ def _artifacts_with(store: Path, name: str) -> list[Path]:
     return sorted(p.parent for p in store.glob(f"*/*/{name}"))
 
 
-def test_damaged_or_deleted_artifacts_of_every_stage_are_detected_and_recomputed(garage, tmp_path):
+def test_damaged_or_deleted_artifacts_of_every_stage_are_detected_and_recomputed(garage, reference, tmp_path):
     """Behind Prefect's cache records: the loaded scan truncated, the preprocessed cloud with
     one byte altered, the segmentation's rows deleted, one vehicle's canonical artifact
     deleted whole and one completion truncated. The rerun finds each by its checksum (or its
@@ -590,8 +609,7 @@ def test_damaged_or_deleted_artifacts_of_every_stage_are_detected_and_recomputed
     from zvec_core.store import ArtifactStore
 
     _, scan = garage
-    store = tmp_path / "store"
-    scan_flow(str(scan), str(tmp_path / "r1"), None, str(store))
+    store = _copied_store(reference, tmp_path)
     loaded = [p for p in _artifacts_with(store, "cloud.parquet") if "format" in
               json.loads((p / "_artifact.json").read_text())["meta"]]
     pre = _artifacts_with(store, "record.json")
@@ -612,13 +630,13 @@ def test_damaged_or_deleted_artifacts_of_every_stage_are_detected_and_recomputed
     (done[1] / "cloud.parquet").write_bytes(data[:100])
     m2 = scan_flow(str(scan), str(tmp_path / "r2"), None, str(store))
     assert m2["summary"]["failed"] == 0
-    assert _files(tmp_path / "r1") == _files(tmp_path / "r2")
+    assert _files(reference[1]) == _files(tmp_path / "r2")
     st = ArtifactStore(str(store))
     for folder in (p for p in store.glob("*/*") if p.is_dir()):
         assert st.verify(folder.name), folder
 
 
-def test_an_artifact_of_an_older_stage_code_version_is_not_used(garage, tmp_path, monkeypatch):
+def test_an_artifact_of_an_older_stage_code_version_is_not_used(garage, reference, tmp_path, monkeypatch):
     """The segment stage's code changes (its code version, the hash of the modules it runs,
     is part of its key and so of every key made from its output): the rerun keeps the
     preprocessed cloud, makes a new segmentation and new canonical vehicles — never the
@@ -628,8 +646,8 @@ def test_an_artifact_of_an_older_stage_code_version_is_not_used(garage, tmp_path
     from tasks import stages
 
     _, scan = garage
-    store = tmp_path / "store"
-    m1 = scan_flow(str(scan), str(tmp_path / "r1"), None, str(store))
+    store = _copied_store(reference, tmp_path)
+    m1 = reference[0]
     before = {n: _artifacts_with(store, n) for n in ("record.json", "instances.json", "transform.json",
                                                      "info.json")}
     real = stages.code_version
@@ -647,7 +665,7 @@ def test_an_artifact_of_an_older_stage_code_version_is_not_used(garage, tmp_path
     assert len(after["transform.json"]) == 2 * n  # every vehicle normalised again, new keys
     assert after["info.json"] == before["info.json"]  # the same points: the same completions
     assert m2["summary"]["completed"] == n
-    f1, f2 = _files(tmp_path / "r1"), _files(tmp_path / "r2")
+    f1, f2 = _files(reference[1]), _files(tmp_path / "r2")
     assert f1.pop(".zvec-outputs.json") != f2.pop(".zvec-outputs.json")  # made from other keys …
     assert f1 == f2  # … the same files
 
@@ -668,23 +686,20 @@ def _manifest_without_timings(run: Path, *paths: Path) -> dict:
     return strip(json.loads(text))
 
 
-def test_same_input_same_output_from_scratch_with_one_or_two_worker_threads(garage, tmp_path):
-    """Two runs of the scan, each from an empty store (nothing cached), completing the
-    vehicles with one worker thread and with two: byte-identical scene, instance files,
-    pictures and report inputs, and the same manifest but for its timings."""
+def test_same_input_same_output_from_scratch_with_one_or_two_worker_threads(garage, reference, tmp_path):
+    """The scan run from an empty store (nothing cached) completing its vehicles with one
+    worker thread, against the reference run's two: byte-identical scene, instance files
+    and pictures, and the same manifest but for its timings."""
     from prefect.task_runners import ThreadPoolTaskRunner
 
     from flows.scan import scan_flow
 
     _, scan = garage
-    runs = []
-    for workers in (1, 2):
-        run, store = tmp_path / f"run{workers}", tmp_path / f"store{workers}"
-        flow = scan_flow.with_options(task_runner=ThreadPoolTaskRunner(max_workers=workers))
-        m = flow(str(scan), str(run), None, str(store))
-        assert m["summary"]["completed"] >= 5
-        assert all(d["cache"] == "miss" for d in m["instances"] if d["status"] == "completed")
-        runs.append((run, store))
-    (r1, s1), (r2, s2) = runs
-    assert _files(r1) == _files(r2)
-    assert _manifest_without_timings(r1, r1, s1) == _manifest_without_timings(r2, r2, s2)
+    run, store = tmp_path / "run", tmp_path / "store"
+    flow = scan_flow.with_options(task_runner=ThreadPoolTaskRunner(max_workers=1))
+    m = flow(str(scan), str(run), None, str(store))
+    assert m["summary"]["completed"] >= 5
+    assert all(d["cache"] == "miss" for d in m["instances"] if d["status"] == "completed")
+    _, r2, s2 = reference
+    assert _files(run) == _files(r2)
+    assert _manifest_without_timings(run, run, store) == _manifest_without_timings(r2, r2, s2)
