@@ -155,15 +155,21 @@ def test_signal_in_a_stage_stops_cleanly_and_the_rerun_matches(world, stage, sig
         assert len(finished) >= 2  # the scan and its cleaned cloud at least
 
 
-def test_a_run_killed_is_reported_by_the_next_run(world, tmp_path):
-    """kill -9 leaves the flow run Running on the server; the next run on the same OUT finds
-    its id in the lock file it left and ends it Crashed, then completes as usual."""
+@pytest.mark.parametrize("stage", STAGES)
+def test_a_run_killed_is_reported_by_the_next_run(world, tmp_path, stage):
+    """kill -9 in each stage (in ``write``: while the run directory is being written) leaves
+    the flow run Running on the server and may leave temporaries; the next run on the same
+    OUT finds its id in the lock file it left and ends it Crashed, then completes: outputs
+    byte-identical to an uninterrupted run, what the killed run finished not redone, no
+    stray temporary file in OUT or the store (issue 20)."""
     out, store = tmp_path / "out", tmp_path / "store"
     cmd = [str(ZVEC), "run", str(world["scan"]), "--out", str(out), "--store", str(store)]
-    code, _, _, left = _interrupt(cmd, world["env"], tmp_path / "logs", "complete", signal.SIGKILL)
+    code, _, _, left = _interrupt(cmd, world["env"], tmp_path / "logs", stage, signal.SIGKILL)
     assert code == -signal.SIGKILL and left == []
     (killed,) = _runs_on(world, out)
     assert killed.state.type.value == "RUNNING" and str(killed.id) in lock_path(out).read_text()
+    assert not (out / "manifest.json").exists()  # nothing in OUT passes for a finished run
+    finished = {p: p.stat().st_mtime_ns for p in store.rglob("_artifact.json")}
     res = subprocess.run(cmd, env={**world["env"], "ZVEC_LOG_DIR": str(tmp_path / "logs2")},
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
@@ -173,8 +179,12 @@ def test_a_run_killed_is_reported_by_the_next_run(world, tmp_path):
     assert [s.type.value for i, s in states.items() if i != killed.id] == ["COMPLETED"]
     assert _outputs(out) == _outputs(world["reference"])
     assert not lock_path(out).exists()
-    # what the killed process was writing is swept by the rerun's writers (issue 20)
+    # what the killed process was writing is swept by the rerun's writers
     assert _strays(out, store) == []
+    # what it had finished (stages, vehicles) was taken from the store, not redone
+    assert {p: p.stat().st_mtime_ns for p in finished} == finished
+    if stage != "preprocess":
+        assert len(finished) >= 2  # the scan and its cleaned cloud at least
 
 
 def test_sigterm_stops_the_temporary_prefect_server(world, tmp_path):
