@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="zvec-prefect-home-"))
+if "PREFECT_HOME" not in os.environ:
+    _home = tempfile.mkdtemp(prefix="zvec-prefect-home-")
+    os.environ["PREFECT_HOME"] = _home
+    # the session's Prefect home (its database, logs) goes when the session ends
+    atexit.register(shutil.rmtree, _home, ignore_errors=True)
 
 import pytest  # noqa: E402
 
