@@ -105,3 +105,40 @@ def test_two_processes_share_one_store_and_a_second_run_into_the_same_out_is_ref
     check_run(tmp_path / "c")
     assert _files(tmp_path / "c") == _files(tmp_path / "a")
     assert json.loads((tmp_path / "c" / "manifest.json").read_text())["summary"]["failed"] == 0
+
+
+def test_two_different_scans_share_only_what_their_keys_match(scan, tmp_path):
+    """A second scan — the first with 2 000 more floor points in an empty corner — in the
+    same store: its scan, preprocessing and segmentation are its own (their keys hash its
+    bytes); a vehicle of it is taken from the first's completions only where its key —
+    its canonical points, the floor under it, the completer's code — is one of theirs;
+    the first scan's rerun is all cache hits and byte-identical."""
+    import numpy as np
+
+    from flows.scan import scan_flow
+    from zvec_core.cloud import PointCloud
+    from zvec_core.io import read_cloud, write_cloud
+
+    store = tmp_path / "store"
+    m1 = scan_flow(str(scan), str(tmp_path / "a"), None, str(store))
+    first = {p.parent.name for p in store.glob("*/*/_artifact.json")}
+    cloud = read_cloud(scan)
+    rng = np.random.default_rng(3)
+    lo = cloud.xyz.min(axis=0)
+    corner = np.c_[lo[:2] + rng.random((2000, 2)) * 0.5, np.full(2000, np.percentile(cloud.xyz[:, 2], 1))]
+    other = tmp_path / "other.ply"
+    write_cloud(other, PointCloud(np.concatenate([cloud.xyz, corner]), origin=cloud.origin))
+    m2 = scan_flow(str(other), str(tmp_path / "b"), None, str(store))
+    assert m2["summary"]["completed"] == m1["summary"]["completed"]
+    second = {p.parent.name for p in store.glob("*/*/_artifact.json")} - first
+    made = {n: [k for k in second if (store / k[:2] / k / n).is_file()]
+            for n in ("record.json", "instances.json", "info.json")}
+    assert len(made["record.json"]) == 1 and len(made["instances.json"]) == 1  # its own stages
+    done_b = [d for d in m2["instances"] if d["status"] == "completed"]
+    hits = [d for d in done_b if d["cache"] == "hit"]
+    # every vehicle either made anew or a completion of the first scan's (its key matched)
+    assert len(made["info.json"]) + len(hits) == len(done_b)
+    assert len(first & {p.parent.name for p in store.glob("*/*/info.json")}) == m1["summary"]["completed"]
+    m3 = scan_flow(str(scan), str(tmp_path / "a2"), None, str(store))
+    assert all(d["cache"] == "hit" for d in m3["instances"] if d["status"] == "completed")
+    assert _files(tmp_path / "a") == _files(tmp_path / "a2")
