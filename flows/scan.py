@@ -289,7 +289,10 @@ def _complete(st: ArtifactStore, canon: dict[int, str], conf: dict, cfg: RunConf
     vehicles, failed, items = {}, {}, []
     for iid, ck in canon.items():
         meta = st.meta(ck)  # the ground under the vehicle is an input of its completion
-        key = stage_key("complete", conf["complete"], meta["points_sha256"], repr(meta.get("ground_y")))
+        # … and so is its view: one seen at one end only is kept as measured (tasks.stages)
+        view = ("view=end",) if meta.get("view") == "end" else ()
+        key = stage_key("complete", conf["complete"], meta["points_sha256"], repr(meta.get("ground_y")),
+                        *view)
         vehicles[iid] = {"id": iid, "canon_key": ck, "done_key": None, "cache": "miss"}
         items.append({"id": iid, "key": key, "canon_key": ck, "force": iid in redo})
 
