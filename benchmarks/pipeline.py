@@ -39,7 +39,7 @@ class _StageMemory:
     def __init__(self, every: float = 0.05):
         import threading
 
-        self.every, self.peaks, self._stop = every, {}, threading.Event()
+        self.every, self.peaks, self.seconds, self._stop = every, {}, {}, threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     @staticmethod
@@ -50,9 +50,13 @@ class _StageMemory:
     def _run(self):
         from zvec_core import interrupt
 
+        last = time.perf_counter()
         while not self._stop.wait(self.every):
             name = getattr(interrupt, "stage", None) or "start"
             self.peaks[name] = max(self.peaks.get(name, 0.0), self._rss_gb())
+            now = time.perf_counter()  # wall time by stage, to the sampling interval
+            self.seconds[name] = self.seconds.get(name, 0.0) + (now - last)
+            last = now
 
     def __enter__(self):
         self._thread.start()
@@ -101,7 +105,7 @@ def _one(n: int, tmp: Path) -> dict:
             "segment_s": st["segment"]["seconds"], "complete_cpu_s": st["complete"]["seconds"],
             "write_s": st.get("write", {}).get("seconds"),
             "hits": m2["summary"]["cache_hits"], "peak_rss_gb": peak_rss_gb(),
-            "stage_rss_gb": memory.peaks}
+            "stage_rss_gb": memory.peaks, "stage_s": memory.seconds}
 
 
 def main() -> None:
@@ -134,12 +138,13 @@ def main() -> None:
                           "rerun / first", "rerun new OUT s", "new OUT / first", "cache hits",
                           "peak RSS GB"], rows))
     stages = ["load", "preprocess", "segment", "normalize", "complete", "write"]
-    print("\nPeak resident memory of the first run, by stage (GiB):\n")
+    print("\nThe first run by stage: wall seconds / peak resident memory (GiB):\n")
     mem_rows = []
     for n, r in results.items():
-        peaks = r["stage_rss_gb"]
+        peaks, secs = r["stage_rss_gb"], r["stage_s"]
         top = max(peaks, key=peaks.get) if peaks else "—"
-        mem_rows.append([f"{r['points'] / 1e6:.1f} M", *[round(peaks.get(s_, float("nan")), 2) for s_ in stages],
+        mem_rows.append([f"{r['points'] / 1e6:.1f} M",
+                         *[f"{secs.get(s_, float('nan')):.1f} s / {peaks.get(s_, float('nan')):.2f}" for s_ in stages],
                          top])
     print(markdown_table(["points", *stages, "peaks in"], mem_rows))
     if 1e7 in results and 3e7 in results:
