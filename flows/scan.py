@@ -18,6 +18,7 @@ from __future__ import annotations
 import zvec_core  # noqa: F401  (first: its BLAS thread setting must precede numpy and scipy)
 
 import contextlib
+import time
 from pathlib import Path
 
 from prefect import flow, get_run_logger, task
@@ -47,6 +48,8 @@ from zvec_core.config import RunConfig, worker_threads
 from zvec_core.errors import StageError, ZvecError
 from zvec_core.io import file_sha256, format_of
 from zvec_core.preflight import preflight
+from zvec_core.progress import report
+from zvec_core.report import summary_markdown
 from zvec_core.runlock import run_lock
 from zvec_core.store import ArtifactStore, default_store
 
@@ -63,12 +66,14 @@ class VehiclesFailed(RuntimeError):
 
 
 @contextlib.contextmanager
-def stage(name: str, scan: str | None = None):
+def stage(name: str, scan: str | None = None, timeline: dict | None = None):
     """Name the stage that is running (the CLI's progress line reads the log message) and
     turn an unexpected exception in it into :class:`StageError` naming it; bad input
-    (:class:`ZvecError`) passes through, with the scan's path when it names no file."""
+    (:class:`ZvecError`) passes through, with the scan's path when it names no file. The
+    stage's wall seconds go into ``timeline[name]`` when it ends."""
     interrupt.set_stage(name)  # first: a signal right after the log line names this stage
     get_run_logger().info("stage %s", name)
+    t0 = time.perf_counter()
     try:
         yield
     except ZvecError as exc:
@@ -77,6 +82,8 @@ def stage(name: str, scan: str | None = None):
         raise
     except Exception as exc:
         raise StageError(name, exc) from exc
+    if timeline is not None:
+        timeline[name] = time.perf_counter() - t0
 
 
 def _task_error(fut) -> str:
@@ -312,6 +319,7 @@ def _complete(st: ArtifactStore, canon: dict[int, str], conf: dict, cfg: RunConf
             done(item, True)
     todo = [i for i in items if not hits[i["id"]]]
     n_done = len(items) - len(todo)
+    report("complete", n_done, len(items))
     if cfg.fanout == "gpu-pool":
         batches = [todo[b::cfg.gpu_batches] for b in range(min(cfg.gpu_batches, len(todo)))]
         futures = {complete_via_deployment.submit(cfg.deployment, st.url, batch, conf["complete"]): batch
@@ -327,6 +335,7 @@ def _complete(st: ArtifactStore, canon: dict[int, str], conf: dict, cfg: RunConf
                 done(item, hits[item["id"]], errors.get(item["id"]))
             n_done += len(batch)
             update_progress_artifact(progress, 100.0 * n_done / max(len(items), 1))
+            report("complete", n_done, len(items))
         return vehicles, failed
 
     futures = {}
@@ -343,6 +352,7 @@ def _complete(st: ArtifactStore, canon: dict[int, str], conf: dict, cfg: RunConf
             done(item, False, _task_error(fut))
         n_done += 1
         update_progress_artifact(progress, 100.0 * n_done / max(len(items), 1))
+        report("complete", n_done, len(items))
     return vehicles, failed
 
 
@@ -350,23 +360,24 @@ def _scan(scan: str, out: str, cfg: RunConfig, store: str, redo=None) -> dict:
     logger = get_run_logger()
     conf = cfg.model_dump()
     st = ArtifactStore(store)
-    with stage("load"):
+    tl: dict[str, float] = {}  # wall seconds of each stage in this run
+    with stage("load", timeline=tl):
         input_doc = {"path": str(scan), "sha256": file_sha256(scan), "format": format_of(scan)}
-        scan_key, _ = _run(load_scan, st, input_doc["sha256"], str(scan))
+        scan_key, load_cache = _run(load_scan, st, input_doc["sha256"], str(scan))
         input_doc["points"] = st.meta(scan_key)["points"]
         # points the reader dropped (a NaN or infinite coordinate), counted, not hidden
         input_doc["dropped_non_finite"] = st.meta(scan_key).get("dropped_non_finite", 0)
-    with stage("preprocess", scan):
-        pre_key, _ = _run(preprocess_scan, st, stage_key("preprocess", conf["preprocess"], scan_key),
+    with stage("preprocess", scan, tl):
+        pre_key, pre_cache = _run(preprocess_scan, st, stage_key("preprocess", conf["preprocess"], scan_key),
                           scan_key, conf["preprocess"])
-    with stage("segment", scan):
+    with stage("segment", scan, tl):
         seg_cfg = {"segment": conf["segment"], "filter": conf["filter"]}
-        seg_key, _ = _run(segment_scan, st, stage_key("segment", seg_cfg, pre_key), pre_key,
+        seg_key, seg_cache = _run(segment_scan, st, stage_key("segment", seg_cfg, pre_key), pre_key,
                           conf["segment"], conf["filter"])
         accepted = [i["id"] for i in st.get_json(seg_key, "instances.json")["instances"]
                     if i["status"] == "accepted"]
     logger.info("%d vehicles to complete", len(accepted))
-    with stage("normalize"):
+    with stage("normalize", timeline=tl):
         canon = {iid: stage_key("normalize", conf["normalize"], scan_key, seg_key, str(iid))
                  for iid in accepted}
         batch = stage_key("normalize", conf["normalize"], *canon.values())
@@ -374,16 +385,23 @@ def _scan(scan: str, out: str, cfg: RunConfig, store: str, redo=None) -> dict:
             refresh_cache=not (st.verify(batch) and all(st.verify(k) for k in canon.values()))
         )(st.url, batch, scan_key, seg_key, canon, conf["normalize"], pre_key, return_state=True)
         canon = {int(k): v for k, v in state.result().items()}
-    with stage("complete"):
+    with stage("complete", timeline=tl):
         vehicles, failed = _complete(st, canon, conf, cfg, set(redo or ()), logger)
+    hits = [v["cache"] == "hit" for v in vehicles.values()]
+    caches = {"load": load_cache, "preprocess": pre_cache, "segment": seg_cache,
+              "normalize": "hit" if state.name == "Cached" else "miss",
+              "complete": "hit" if all(hits) else "miss" if not any(hits) else "partial"}
 
     stage_seconds = {
         "load": {"seconds": st.meta(scan_key).get("seconds")},
         "preprocess": {"seconds": st.meta(pre_key).get("seconds")},
         "segment": {k: v for k, v in st.meta(seg_key).items()},
+        "normalize": {"seconds": tl["normalize"]},  # its artifacts record no compute time
         "complete": {"seconds": sum(v.get("seconds") or 0 for v in vehicles.values()),
                      "vehicles": len(vehicles), "failed": len(failed), "fanout": cfg.fanout},
     }
+    for name, doc in stage_seconds.items():  # this run: a cache hit or not, and its wall time
+        doc.update(cache=caches[name], wall_seconds=tl[name])
     with stage("write"):
         manifest = write_outputs(st.url, str(out), scan_key, pre_key, seg_key,
                                  [vehicles[i] for i in sorted(vehicles)], conf, input_doc,
@@ -396,13 +414,8 @@ def _scan(scan: str, out: str, cfg: RunConfig, store: str, redo=None) -> dict:
                for d in manifest["instances"] if d["status"] != "rejected"],
         description=f"vehicles of {Path(scan).name}",
     )
-    s = manifest["summary"]
-    create_markdown_artifact(
-        key="zvec-summary",
-        markdown=(f"# {Path(scan).name}\n\n{s['completed']} completed, {s['failed']} failed, "
-                  f"{s['rejected']} rejected; {s['generated_points']:,} points generated; "
-                  f"{s['cache_hits']} vehicles from cache.\n\nRun directory: `{out}`"),
-    )
+    create_markdown_artifact(key="zvec-summary", markdown=summary_markdown(Path(out), manifest),
+                             description=f"summary of {Path(scan).name}")
     if failed:
         raise VehiclesFailed(failed, manifest)
     return manifest

@@ -18,11 +18,12 @@ from zvec_core.io import atomic_write, write_cloud
 from zvec_core.metrics import chamfer, kl_occupancy, no_reference_metrics, uniform_resample
 from zvec_core.preprocess import PreprocessRecord
 from zvec_core.recompose import RestoredInstance, recompose
-from zvec_core.report import write_report
-from zvec_core.rundir import write_json
+from zvec_core.report import ROBUSTNESS, write_report
+from zvec_core.rundir import software, write_json
 from zvec_core.store import ArtifactStore, artifact_key
+from zvec_core.viewer import GENERATED, MEASURED, SCENE_POINTS, cloud_data, decimate, write_data
 
-from .stages import restore
+from .stages import _stage_modules, code_version, restore
 
 SCHEMA = "zvec.run/1"
 
@@ -48,16 +49,17 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
     store = ArtifactStore(store_url)
     out_p = Path(out)
     out_p.mkdir(parents=True, exist_ok=True)
-    outputs_key = artifact_key("outputs", _OUTPUTS_VERSION, config, scan_key, pre_key, seg_key,
+    version = _OUTPUTS_VERSION + code_version(*_stage_modules("outputs"))
+    outputs_key = artifact_key("outputs", version, config, scan_key, pre_key, seg_key,
                                *[f"{v['id']}:{v.get('done_key')}:{v.get('error')}" for v in vehicles])
-    reused = _reuse(out_p, outputs_key, vehicles)
+    reused = _reuse(out_p, outputs_key, vehicles, stage_seconds)
     if reused is not None:  # same inputs, files intact: only the cache fields change
         write_json(out_p / "manifest.json", reused)
         write_report(out_p, reused)
         return reused
     earlier = _begin_writing(out_p)  # before anything else is made in OUT
     (out_p / "figures").mkdir(exist_ok=True)
-    fetched = _from_store(store, out_p, outputs_key, vehicles, input_doc, earlier)
+    fetched = _from_store(store, out_p, outputs_key, vehicles, input_doc, earlier, stage_seconds)
     if fetched is not None:  # this very run was written before, into another OUT
         (out_p / INCOMPLETE).unlink()
         return fetched
@@ -88,17 +90,22 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
         if old.suffix.lstrip(".") != ext:
             old.unlink()
     write_cloud(out_p / f"scene_completed.{ext}", scene)
+    viewer = _scene_viewer(out_p, scene, record, config["preprocess"]["band"]["max_height"])
     counts = {s: sum(d["status"] == s for d in docs) for s in ("completed", "failed", "rejected")}
     summary = {**counts, "instances": len(docs), "scene_points": len(scene),
                "generated_points": int(scene.attributes["completed"].sum()),
                "background_points": len(background), "outliers_removed": len(outliers),
                "cache_hits": sum(d["cache"] == "hit" for d in docs),
                "cleaned_points": len(cleaned_rows)}
+    extent = scan.xyz[:, :2].max(0) - scan.xyz[:, :2].min(0)  # the scan's box on the floor
+    summary.update(extent_m=[float(e) for e in extent], area_m2=float(np.prod(extent)))
     manifest = {"schema": SCHEMA, "input": input_doc, "config": config, "store": store_url,
+                "software": software(),
                 "stages": {**stage_seconds, "preprocess": _preprocess_stage(stage_seconds, record)},
                 "instances": docs, "summary": summary,
                 "files": {"scene": f"scene_completed.{ext}", "report": "report.html",
-                          "figures": ["figures/bev.png", "figures/bev_instances.png"]}}
+                          "figures": ["figures/bev.png", "figures/bev_instances.png"],
+                          "viewer": viewer}}
     write_json(out_p / "manifest.json", manifest)
     write_report(out_p, manifest)
     files = {p.relative_to(out_p).as_posix(): _sha(p) for p in sorted(out_p.rglob("*"))
@@ -110,6 +117,22 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
                                   "manifest.json": out_p / "manifest.json"})
     (out_p / INCOMPLETE).unlink()
     return manifest
+
+
+def _scene_viewer(out: Path, scene: PointCloud, record: PreprocessRecord, band_top: float) -> str:
+    """The scene's 3D view: the vehicles and what stands beside them — points up to the
+    height band's top (the ceiling would hide everything from above) — with the vehicles'
+    points kept whole up to half of the budget and the rest drawn from the background."""
+    n, d = np.asarray(record.ground.normal), record.ground.d
+    low = scene.xyz @ n - d <= band_top
+    iid = scene.attributes["instance_id"]
+    vehicle, background = np.flatnonzero(iid >= 0), np.flatnonzero((iid < 0) & low)
+    vehicle = vehicle[decimate(len(vehicle), SCENE_POINTS // 2, seed=1)]
+    background = background[decimate(len(background), SCENE_POINTS - len(vehicle), seed=2)]
+    rows = np.r_[background, vehicle]
+    kind = np.where(iid[rows] < 0, 0, np.where(scene.attributes["completed"][rows] == 1, GENERATED, MEASURED))
+    return write_data(out, "scene", cloud_data(scene.world[rows], kind, scene.attributes["confidence"][rows],
+                                               limit=SCENE_POINTS, title="scene"))
 
 
 def _begin_writing(out: Path) -> list[str]:
@@ -129,13 +152,14 @@ def _begin_writing(out: Path) -> list[str]:
         f.write(b"A zvec run was stopped while writing this run directory: its files are not "
                 b"one complete run.\nRerun the same command to replace them (finished stages "
                 b"and vehicles come from the store).\n")
-    for name in ("manifest.json", _STAMP):
+    # the manifest, the stamp, and a robustness table of the earlier outputs' vehicles
+    for name in ("manifest.json", _STAMP, ROBUSTNESS):
         (out / name).unlink(missing_ok=True)
     return earlier
 
 
 def _from_store(store: ArtifactStore, out: Path, key: str, vehicles: list[dict],
-                input_doc: dict, earlier: list[str]) -> dict | None:
+                input_doc: dict, earlier: list[str], stage_seconds: dict) -> dict | None:
     """The run directory of ``key`` copied from the store into ``out`` (whatever an
     earlier run left there is replaced), with this run's input and cache fields; None if
     the store does not hold it intact."""
@@ -147,7 +171,7 @@ def _from_store(store: ArtifactStore, out: Path, key: str, vehicles: list[dict],
     store.get_files(key, out)
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["input"], manifest["store"] = input_doc, store.url
-    manifest = _with_cache_fields(manifest, vehicles)
+    manifest = _with_cache_fields(manifest, vehicles, stage_seconds)
     write_json(out / "manifest.json", manifest)
     write_report(out, manifest)
     sums = {rec["names"][n]: d for n, d in rec["files"].items() if rec["names"][n] != "manifest.json"}
@@ -191,9 +215,13 @@ def _write_vehicle(store: ArtifactStore, out_p: Path, scan: PointCloud, inst: di
     write_cloud(out_p / base / "completed.ply", completed)
     picture = Path("figures") / f"vehicle_{inst['id']}.png"
     save_vehicle(out_p / picture, done.xyz, gen, confidence)
+    kind = np.where(completed.attributes["completed"] == 1, GENERATED, MEASURED)
+    view3d = write_data(out_p, f"vehicle_{inst['id']}",
+                        cloud_data(completed.world, kind, completed.attributes["confidence"],
+                                   title=f"vehicle {inst['id']}"))
     doc["files"].update(completed=(base / "completed.ply").as_posix(),
                         canonical_completed=(base / "canonical_completed.ply").as_posix(),
-                        picture=picture.as_posix())
+                        picture=picture.as_posix(), view3d=view3d)
     l1, l2 = chamfer(done.xyz, canon.xyz)
     # a completed vehicle's reason is the completer's note, if it has one (a vehicle seen at
     # one end only is kept as measured, and says so)
@@ -210,7 +238,8 @@ def _write_vehicle(store: ArtifactStore, out_p: Path, scan: PointCloud, inst: di
 
 _STAMP = ".zvec-outputs.json"
 INCOMPLETE = "INCOMPLETE"
-_VOLATILE = {"manifest.json", "report.html", _STAMP, INCOMPLETE}
+# not in the stamp or the store: rewritten by every run (plotly.min.js: copied from the package)
+_VOLATILE = {"manifest.json", "report.html", _STAMP, INCOMPLETE, "plotly.min.js"}
 _OUTPUTS_VERSION = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
 
 
@@ -222,7 +251,7 @@ def _sha(path: Path) -> str:
     return h.hexdigest()
 
 
-def _reuse(out: Path, key: str, vehicles: list[dict]) -> dict | None:
+def _reuse(out: Path, key: str, vehicles: list[dict], stage_seconds: dict) -> dict | None:
     """The previous manifest with fresh cache fields, if ``out`` holds this very run's
     outputs and every file still matches its checksum; else None (write everything)."""
     try:
@@ -236,10 +265,18 @@ def _reuse(out: Path, key: str, vehicles: list[dict]) -> dict | None:
         p = out / rel
         if not p.is_file() or _sha(p) != digest:
             return None
-    return _with_cache_fields(manifest, vehicles)
+    return _with_cache_fields(manifest, vehicles, stage_seconds)
 
 
-def _with_cache_fields(manifest: dict, vehicles: list[dict]) -> dict:
+_RUN_FIELDS = ("cache", "wall_seconds")  # of this run's stages (the rest: when computed)
+
+
+def _with_cache_fields(manifest: dict, vehicles: list[dict], stage_seconds: dict) -> dict:
+    """An earlier manifest of the same outputs with this run's cache fields: per vehicle,
+    per stage (and the stage's wall seconds in this run)."""
+    for name, doc in stage_seconds.items():
+        run = {k: doc[k] for k in _RUN_FIELDS if k in doc}
+        manifest["stages"].setdefault(name, {}).update(run)
     cache = {v["id"]: v.get("cache") for v in vehicles}
     for doc in manifest["instances"]:
         if doc["status"] in ("completed", "failed") and doc["id"] in cache:

@@ -36,6 +36,10 @@ _STAGE_ROOTS = {
     "segment": ("zvec_core.segment", "zvec_core.instances", "zvec_core.bev", "zvec_core.figures"),
     "normalize": ("zvec_core.normalize", "zvec_core.preprocess"),  # its record gives the floor
     "complete": ("zvec_core.complete",),
+    # the run directory's files (tasks.outputs adds its own source): scene, clouds, figures,
+    # the 3D views' data, metrics; report.html is rewritten by every run
+    "outputs": ("zvec_core.recompose", "zvec_core.figures", "zvec_core.viewer", "zvec_core.metrics",
+                "zvec_core.io", "zvec_core.rundir"),
 }
 
 

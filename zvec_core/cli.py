@@ -7,7 +7,6 @@ naming the file and the problem. No traceback ever reaches the terminal.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
@@ -41,10 +40,25 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
-    rich_markup_mode="rich",
+    rich_markup_mode="markdown",
 )
 console = Console(soft_wrap=True)
 err_console = Console(stderr=True, highlight=False, soft_wrap=True)
+# 0 --quiet (errors and the report's path only), 1 normal, 2 --verbose (log lines too)
+_VERBOSITY = {"level": 1}
+_GLOBAL_FLAGS = ("--quiet", "-q", "--verbose")
+
+
+@app.callback()
+def _options(
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Print only errors and, after a run, the report's path."),
+    verbose: bool = typer.Option(False, "--verbose", help="Also print the run's log lines (stderr) and the table of every vehicle."),
+) -> None:
+    """Options of every command; they may also follow the command (zvec run scan.laz -o out --quiet)."""
+    if quiet and verbose:
+        raise ConfigError("--quiet and --verbose exclude each other")
+    _VERBOSITY["level"] = 0 if quiet else 2 if verbose else 1
+    console.quiet = quiet
 
 
 def _parse_floats(text: str, sep: str, n: int, what: str) -> tuple[float, ...]:
@@ -62,7 +76,10 @@ def info(
     file: Path = typer.Argument(..., help="Point-cloud file (.las .laz .ply .pcd .parquet)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of tables."),
 ) -> None:
-    """Points, bounds, attributes and (for LAS/LAZ) version, point format, scale, offset."""
+    """Points, bounds, attributes and (for LAS/LAZ) version, point format, scale, offset.
+
+    Example: zvec info scan.laz
+    """
     from .io import read_cloud
 
     t0 = time.perf_counter()
@@ -170,6 +187,8 @@ def synth(
     Writes OUT plus OUT-stem.truth.json (vehicles, poses, boxes, planes),
     .truth-labels.parquet (per-point label) and .truth-surfaces.parquet (complete
     vehicle surfaces).
+
+    Example: zvec synth garage.laz --seed 3
     """
     from .io import format_of
     from .synth import GarageConfig, make_garage, save_scan
@@ -218,7 +237,10 @@ def synth_vehicle(
     points: int = typer.Option(20000, help="Observed points wanted."),
     noise: float = typer.Option(0.005, help="Range noise σ, m."),
 ) -> None:
-    """Synthesise one vehicle's partial scan and its complete surface (OUT-stem.complete.ply)."""
+    """Synthesise one vehicle's partial scan and its complete surface (OUT-stem.complete.ply).
+
+    Example: zvec synth-vehicle car.ply --view side --points 20000
+    """
     from .cloud import PointCloud
     from .io import format_of, write_cloud
     from .synth import make_partial_vehicle
@@ -247,6 +269,8 @@ def preprocess(
     Fits the ground (and ceiling, if any) plane, keeps the height band above the ground
     (ramps and tilted scans included) and removes outliers by SOR + ROR on a voxel copy,
     mapped back to the dense points. Original indices and attributes are kept.
+
+    Example: zvec preprocess scan.laz -o band.laz
     """
     from .config import PreprocessConfig, stage_config
     from .io import atomic_write, format_of, read_cloud, write_cloud
@@ -289,6 +313,8 @@ def segment(
 
     Accepted vehicles are written as PLY (double xyz, all attributes, point_index into the
     scan); rejected candidates are listed with their reason. Look at bev_instances.png.
+
+    Example: zvec segment scan.laz -o segments/
     """
     from .bev import rasterize
     from .config import FilterConfig, PreprocessConfig, SegmentConfig, read_config_file, load_config
@@ -361,6 +387,8 @@ def evaluate(
 
     Scored over scan points within the height band (true ground plane), which is what
     segmentation can see; IoU ≥ 0.5 matches are unique.
+
+    Example: zvec eval demo_out/run --truth demo_out/garage.laz
     """
     from .metrics import instance_scores
     from .rundir import instance_point_indices, read_instances
@@ -409,6 +437,8 @@ def ablation(
     Variants: none (scene coordinates), center, orient (centre + heading), full (Z→Y,
     centre, heading, bbox recentring, unit scale). Distances are divided by each
     reference's largest extent.
+
+    Example: zvec ablation --instances 10
     """
     from .ablation import METRICS, ablation_cases, run_ablation
     from .complete import get_completer
@@ -462,6 +492,8 @@ def check(
     memory, the output folder (writable, not a file, not in use), the store (driver,
     reachable, writable), the model weights on this machine and the device. Exit 0 when a
     run would start; otherwise exit 2 with one line saying what to do.
+
+    Example: zvec check scan.laz --out runs/level2 --config settings.toml
     """
     from .preflight import preflight
 
@@ -487,7 +519,10 @@ def config_show(
     config: Optional[Path] = typer.Option(None, "--config", help="TOML/JSON/YAML settings to apply over the defaults."),
     as_json: bool = typer.Option(False, "--json", help="Print the effective settings as JSON."),
 ) -> None:
-    """The effective settings (defaults, or a file over them), key by key with units."""
+    """The effective settings (defaults, or a file over them), key by key with units.
+
+    Example: zvec config show --config settings.toml
+    """
     from .preflight import check_config
 
     cfg, where = check_config(config)
@@ -495,11 +530,20 @@ def config_show(
         typer.echo(cfg.model_dump_json(indent=1))
         return
     table = Table(title=f"settings: {where}", title_justify="left")
-    for col in ("key", "value", "meaning"):
-        table.add_column(col)
+    table.add_column("key", no_wrap=True)  # whole, to be found and copied
+    table.add_column("value", max_width=28, overflow="fold")
+    table.add_column("unit", no_wrap=True)
+    table.add_column("meaning")
     for key, value, text in _settings_rows(cfg):
-        table.add_row(key, json.dumps(value), text)
+        table.add_row(key, json.dumps(value), *_unit(text))
     console.print(table)
+
+
+def _unit(description: str) -> tuple[str, str]:
+    """(unit, meaning) of a setting's description, written "UNIT; meaning" (e.g. "m; RANSAC
+    inlier distance"); no unit for a count, a share or a switch."""
+    unit, sep, rest = description.partition("; ")
+    return (unit, rest) if sep and len(unit) <= 20 else ("", description)
 
 
 def _settings_rows(model, prefix: str = ""):
@@ -523,7 +567,10 @@ _MODELS = {"sam3": ("facebook/sam3", ("config.json", "processor_config.json"))}
 
 @models_app.command("status")
 def models_status() -> None:
-    """Which model weights are on this machine (looked up offline)."""
+    """Which model weights are on this machine (looked up offline).
+
+    Example: zvec models status
+    """
     from .preflight import hf_cache_dir, local_weights
 
     table = Table(title=f"models (Hugging Face cache: {hf_cache_dir()})", title_justify="left")
@@ -540,7 +587,10 @@ def models_fetch(
     model: Optional[str] = typer.Option(None, help="Model id or URL-less name to fetch instead of the default."),
 ) -> None:
     """Download a backend's weights into the Hugging Face cache (needs internet; SAM 3 is
-    gated: accept its licence on huggingface.co and `hf auth login` first)."""
+    gated: accept its licence on huggingface.co and `hf auth login` first).
+
+    Example: zvec models fetch sam3
+    """
     if name not in _MODELS:
         raise ConfigError(f"unknown model {name!r}; known: {', '.join(_MODELS)}")
     model_id = model or _MODELS[name][0]
@@ -572,6 +622,8 @@ def run(
     written). Uses the Prefect server in PREFECT_API_URL if set, else a temporary local one. Every
     stage is cached by content hash in the store: a rerun skips what is done, and after a
     failure redoes only the failed vehicles. Exit code 1 if some vehicles failed (listed).
+
+    Example: zvec run scan.laz --out runs/level2 --config settings.toml
     """
     from .interrupt import armed
     from .preflight import preflight
@@ -598,8 +650,8 @@ def _scan_flow(scan: Path, out: Path, conf: dict, store: str, command: str, word
     interrupt.set_stage("startup")  # of the Prefect flow run (and a temporary server)
     t0 = time.perf_counter()
     try:
-        with console.status(f"[bold]{words}…", spinner="dots") as status, _stage_progress(status, scan):
-            interrupt.set_status(status)
+        with _RunProgress(scan, words) as display:
+            interrupt.set_status(display)
             manifest = scan_flow(str(scan), str(out), conf, store, redo)
     except VehiclesFailed as exc:
         _print_run(exc.manifest, out, time.perf_counter() - t0)
@@ -611,32 +663,92 @@ def _scan_flow(scan: Path, out: Path, conf: dict, store: str, command: str, word
 _STAGE_WORDS = {"load": "reading the scan", "preprocess": "preprocessing", "segment": "segmenting",
                 "normalize": "normalising the vehicles", "complete": "completing the vehicles",
                 "write": "writing the run directory"}
+_BAR_WORDS = {"read": "points read", "preprocess": "preprocessing steps", "complete": "vehicles completed"}
 
 
-class _StatusHandler(logging.Handler):
-    """Shows the scan flow's "stage NAME" log records on the terminal's status line."""
+class _RunProgress(logging.Handler):
+    """The scan flow's progress on the terminal: the stage running (from its "stage NAME"
+    log record) and bars for reading, preprocessing and the completion fan-out (records of
+    :mod:`zvec_core.progress`). On a terminal a rich display; otherwise (a CI log, a pipe)
+    plain lines, a bar's at each quarter; nothing with --quiet; every log line on stderr
+    with --verbose."""
 
-    def __init__(self, status, scan: Path):
+    def __init__(self, scan: Path, words: str):
         super().__init__(logging.INFO)
-        self.status, self.scan, self.t0 = status, scan, time.perf_counter()
+        self.scan, self.words, self.t0 = scan, words, time.perf_counter()
+        self.level = _VERBOSITY["level"]
+        self.live = self.level > 0 and console.is_terminal
+        self.bars: dict[str, int] = {}
+        self.printed: dict[str, int] = {}
+        self.progress = None
+        self.loggers = [logging.getLogger("prefect.flow_runs"), logging.getLogger("zvec.progress")]
+        if self.level >= 2:  # --verbose: every record of the run's loggers, on stderr
+            self.echo = logging.StreamHandler(sys.stderr)
+            self.echo.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s", "%H:%M:%S"))
+            self.loggers += [logging.getLogger("prefect.task_runs")]
+        else:
+            self.echo = None
+
+    def __enter__(self):
+        if self.live:
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn,
+                                       TextColumn, TimeElapsedColumn)
+
+            self.progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                                     MofNCompleteColumn(), TimeElapsedColumn(), console=console)
+            self.progress.start()
+            self.stage_task = self.progress.add_task(f"[bold]{self.words}", total=None)
+        elif self.level > 0:
+            console.print(f"{self.words}…", highlight=False)
+        for lg in self.loggers:
+            lg.addHandler(self)
+            if self.echo is not None:
+                lg.addHandler(self.echo)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for lg in self.loggers:
+            lg.removeHandler(self)
+            if self.echo is not None:
+                lg.removeHandler(self.echo)
+        self.stop()
+
+    def stop(self) -> None:  # also what zvec_core.interrupt calls before its line
+        if self.progress is not None:
+            self.progress.stop()
+            self.progress = None
 
     def emit(self, record: logging.LogRecord) -> None:
-        msg = record.getMessage()
-        if msg.startswith("stage "):
-            name = msg[6:].strip()
-            self.status.update(f"[bold]{self.scan.name}: {_STAGE_WORDS.get(name, name)}…[/] "
-                               f"({time.perf_counter() - self.t0:.0f} s)")
+        try:
+            bar = getattr(record, "zvec_progress", None)
+            if bar is not None:
+                self._bar(*bar)
+            elif record.getMessage().startswith("stage "):
+                self._stage(record.getMessage()[6:].strip())
+        except Exception:  # noqa: BLE001 - a display problem never stops the run
+            pass
 
+    def _stage(self, name: str) -> None:
+        words = _STAGE_WORDS.get(name, name)
+        elapsed = time.perf_counter() - self.t0
+        if self.progress is not None:
+            self.progress.update(self.stage_task, description=f"[bold]{self.scan.name}: {words}")
+        elif self.level > 0:
+            console.print(f"[{elapsed:6.1f} s] {self.scan.name}: {words}", markup=False, highlight=False)
 
-@contextlib.contextmanager
-def _stage_progress(status, scan: Path):
-    handler = _StatusHandler(status, scan)
-    flow_logger = logging.getLogger("prefect.flow_runs")
-    flow_logger.addHandler(handler)
-    try:
-        yield
-    finally:
-        flow_logger.removeHandler(handler)
+    def _bar(self, name: str, done: int, total: int) -> None:
+        words = _BAR_WORDS.get(name, name)
+        if self.progress is not None:
+            if name not in self.bars:
+                self.bars[name] = self.progress.add_task(f"  {words}", total=max(total, 1))
+            self.progress.update(self.bars[name], completed=done, total=max(total, 1))
+            return
+        if self.level == 0 or total <= 0:
+            return
+        quarter = 4 * done // total  # plain lines: at each quarter done
+        if quarter > self.printed.get(name, -1 if done == 0 else 0):
+            self.printed[name] = quarter
+            console.print(f"           {words}: {done:,} of {total:,}", markup=False, highlight=False)
 
 
 @app.command()
@@ -650,6 +762,8 @@ def retry(
     Reads the run's manifest (input, settings, store), recomputes only those vehicles'
     completions — every other stage and vehicle comes from the store — and rewrites the
     scene, manifest and report. Exit 1 if a vehicle still fails.
+
+    Example: zvec retry runs/level2 --vehicle 12 --vehicle 17
     """
     manifest_path = rundir / "manifest.json"
     try:
@@ -684,11 +798,39 @@ def retry(
 
 
 def _print_run(manifest: dict, out: Path, seconds: float) -> None:
-    s = manifest["summary"]
-    console.print(f"[green]{s['completed']} vehicles completed[/], {s['failed']} failed, "
-                  f"{s['rejected']} candidates rejected; {s['generated_points']:,} points generated; "
-                  f"{s['cache_hits']} vehicles from cache; {seconds:.1f} s")
-    console.print(f"report: {out / 'report.html'}   scene: {out / manifest['files']['scene']}")
+    """The run's summary (as in the report): stages, vehicles, failures; the per-vehicle
+    table with --verbose; the last line is the report's path (printed with --quiet too)."""
+    from .report import fmt, report_context
+
+    c = report_context(out, manifest)
+    s = c["summary"]
+    if _VERBOSITY["level"] > 0:
+        t = Table(title=f"{c['name']}: {c['input']['points']:,} points, config {c['config_hash']}",
+                  title_justify="left")
+        for col, just in (("stage", "left"), ("seconds", "right"), ("cache", "left"), ("when computed, s", "right")):
+            t.add_column(col, justify=just)
+        for r in c["stages"]:
+            t.add_row(r["name"], fmt(r["wall"], 3), r["cache"] or "—", fmt(r["seconds"], 3))
+        console.print(t)
+        rows = [v for v in c["vehicles"] if v["status"] != "rejected"]
+        if _VERBOSITY["level"] >= 2 or c["failed"]:
+            v_t = Table(title="vehicles" if _VERBOSITY["level"] >= 2 else "failed vehicles", title_justify="left")
+            # narrow enough for an 80-column terminal: the reason wraps, nothing else does
+            for col in ("id", "status", "conf.", "points", "gen.", "L×W×H m", "CD-L1", "reason"):
+                v_t.add_column(col, justify="left" if col in ("status", "reason") else "right",
+                               no_wrap=col != "reason")
+            for v in rows if _VERBOSITY["level"] >= 2 else c["failed"]:
+                style = {"failed": "red", "completed": "green"}.get(v["status"])
+                v_t.add_row(str(v["id"]), f"[{style}]{v['status']}[/]" if style else v["status"],
+                            fmt(v["confidence"], 2), fmt(v["points"]), fmt(v["generated"]),
+                            "×".join(fmt(v[k], 3) for k in ("length", "width", "height")),
+                            fmt(v["cd"], 2), v["reason"] or "")
+            console.print(v_t)
+        console.print(f"[green]{s['completed']} vehicles completed[/], {s['failed']} failed, "
+                      f"{s['rejected']} candidates rejected; {s['generated_points']:,} points generated; "
+                      f"{s['cache_hits']} vehicles from cache; {seconds:.1f} s")
+        console.print(f"scene: {out / manifest['files']['scene']}", highlight=False)
+    typer.echo(f"report: {out / 'report.html'}")
 
 
 @app.command()
@@ -696,7 +838,10 @@ def demo(
     out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="Folder for the sample scan and its run."),
     seed: int = typer.Option(0, help="Seed of the sample garage."),
 ) -> None:
-    """Synthesise the sample garage (36 m × 30 m, 30 vehicles), run it, print the report path."""
+    """Synthesise the sample garage (36 m × 30 m, 30 vehicles), run it, print the report path.
+
+    Example: zvec demo --out demo_out
+    """
     from .synth import GarageConfig, make_garage, save_scan
 
     out.mkdir(parents=True, exist_ok=True)
@@ -724,6 +869,8 @@ def complete(
 
     Observed points keep their coordinates and attributes; generated points get
     completed = 1 (intensity and gps_time from the vehicle's median).
+
+    Example: zvec complete car.ply --out car_completed.ply --up y
     """
     from .cloud import PointCloud
     from .complete import get_completer
@@ -780,6 +927,9 @@ def robustness_cmd(
         "(repeat the option): each completion is then scored against it, F-score at --tau and CD-L1."),
     tau: float = typer.Option(0.05, help="F-score threshold in the files' units (metres for scans)."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+    report: Optional[Path] = typer.Option(
+        None, "--report", help="A run directory whose report gets this table (written to its "
+        "robustness.json, and its report.html rendered again), e.g. for that run's own vehicles."),
 ) -> None:
     """Paper Table 3: downsample inputs to 50/25/10/5/1 %, complete, report KL divergences
     of completed(down) vs raw(down), raw(full) and completed(full), with the protocol's noise
@@ -787,6 +937,8 @@ def robustness_cmd(
     completion against the true surface (KL measures agreement, not accuracy).
 
     Example: zvec robustness car.ply --truth car_surface.ply --up z"""
+    if report is not None and not (report / "manifest.json").is_file():
+        raise ConfigError(f"{report}: not a ZVeC run directory (no manifest.json) for --report")
     from .complete import get_completer
     from .config import CompleteConfig, NormalizeConfig, load_config
     from .io import read_cloud
@@ -805,6 +957,8 @@ def robustness_cmd(
     with console.status(f"[bold]completing {len(clouds)} inputs at 5 sparsity levels…", spinner="dots"):
         res = robustness(impl, clouds, seed=seed, normalize_config=frame, floors=floors, truths=truths, tau=tau)
         floor = kl_noise_floor(clouds, frame, seed)
+    if report is not None:
+        _robustness_into_report(report, res, floor, inputs, impl.name, seed, tau, bool(truths))
     if as_json:
         typer.echo(json.dumps({**{str(k): v for k, v in res.items()}, "kl_noise_floor": floor}, indent=1))
         return
@@ -824,6 +978,31 @@ def robustness_cmd(
     console.print(t)
     console.print(f"KL noise floor of the protocol (two disjoint random halves of each input, "
                   f"resampled alike): {floor:.4f}")
+
+
+def _robustness_into_report(run: Path, res: dict, floor: float, inputs: list[Path], completer: str,
+                            seed: int, tau: float, truths: bool) -> None:
+    """``RUN/robustness.json`` (the table as the report shows it) and the report again."""
+    from .report import ROBUSTNESS, write_report
+    from .rundir import write_json
+
+    columns = ["KL vs raw (down)", "KL vs raw (full)", "KL vs completed (full)"]
+    keys = ["vs_raw_down", "vs_raw_full", "vs_completed_full"]
+    if truths:
+        columns += [f"F@{tau:g} vs truth", "CD-L1 vs truth"]
+        keys += ["f_score", "cd_l1"]
+    rows = [["100 %", None, None, None, *((res["full"]["f_score"], res["full"]["cd_l1"]) if truths else ())]] \
+        if truths else []
+    rows += [[f"{100 * r:g} %", *(row.get(k) for k in keys)] for r, row in res.items() if r != "full"]
+    protocol = ("Each input randomly downsampled (seed %d) to 50/25/10/5/1 %% of its points and completed "
+                "(%s); KL of 3-D occupancy histograms, 32³ bins over the common box, on 16 384 even "
+                "samples of each cloud (paper Table 3)%s." % (
+                    seed, completer, f"; F-score at {tau:g} and CD-L1 against the true surface" if truths else ""))
+    write_json(run / ROBUSTNESS, {"protocol": protocol, "columns": columns, "rows": rows,
+                                  "kl_noise_floor": floor, "inputs": [str(p) for p in inputs],
+                                  "completer": completer, "seed": seed, "tau": tau})
+    write_report(run, json.loads((run / "manifest.json").read_text()))
+    err_console.print(f"robustness table added to {run / 'report.html'}")  # stdout: the table or JSON
 
 
 def _check_up(up: str) -> None:
@@ -854,6 +1033,8 @@ def main(argv: list[str] | None = None) -> None:
     from .logfile import log_exception
 
     args = sys.argv[1:] if argv is None else list(argv)
+    # --quiet / --verbose anywhere on the line (no command has options of those names)
+    args = [a for a in args if a in _GLOBAL_FLAGS] + [a for a in args if a not in _GLOBAL_FLAGS]
     command = next((a for a in args if not a.startswith("-")), "zvec")
     try:
         app(args=args, prog_name="zvec", standalone_mode=True)

@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 from .cloud import PointCloud
 from .config import BandConfig, DenoiseConfig, PlaneConfig, PreprocessConfig
 from .errors import InputError
+from .progress import report
 
 __all__ = [
     "Plane",
@@ -431,18 +432,21 @@ def preprocess(cloud: PointCloud, config: PreprocessConfig | None = None,
     t0 = time.perf_counter()
     ground, ceiling, info = fit_boundary_planes(cloud.xyz, cfg.planes)
     seconds["planes"] = time.perf_counter() - t0
+    report("preprocess", 1, 3)
 
     t0 = time.perf_counter()
     in_band = height_band(cloud.xyz, ground, cfg.band)
     h = ground.height(cloud.xyz)
     band_idx = np.flatnonzero(in_band)
     seconds["band"] = time.perf_counter() - t0
+    report("preprocess", 2, 3)
 
     keep_band, dinfo = denoise(cloud.xyz[band_idx], cfg.denoise)
     for key, s in dinfo["seconds"].items():
         seconds[f"denoise_{key}"] = s
     kept = band_idx[keep_band]
     cleaned = cloud.subset(kept)
+    report("preprocess", 3, 3)
     seconds["total"] = time.perf_counter() - t_all
     counts = {
         "input": len(cloud),

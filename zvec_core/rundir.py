@@ -72,3 +72,29 @@ def instance_point_indices(run: str | os.PathLike, inst: dict) -> np.ndarray:
     if "point_index" not in cloud.attributes:
         raise CorruptFileError("partial cloud has no point_index property", Path(run) / rel)
     return cloud.attributes["point_index"].astype(np.int64)
+
+
+_SOFTWARE: dict | None = None
+
+
+def software() -> dict:
+    """The program that wrote a run directory: the package version and a hash of the
+    source of zvec_core, tasks and flows (what a bug report names)."""
+    global _SOFTWARE
+    if _SOFTWARE is None:
+        import hashlib
+        from importlib import metadata
+
+        root = Path(__file__).resolve().parent.parent
+        h = hashlib.sha256()
+        for pkg in ("zvec_core", "tasks", "flows"):
+            for p in sorted((root / pkg).rglob("*")):
+                if p.suffix in (".py", ".j2") and "__pycache__" not in p.parts:
+                    h.update(p.relative_to(root).as_posix().encode())
+                    h.update(p.read_bytes())
+        try:
+            version = metadata.version("zvec")
+        except metadata.PackageNotFoundError:
+            version = None
+        _SOFTWARE = {"zvec": version, "code": h.hexdigest()[:12]}
+    return dict(_SOFTWARE)

@@ -14,6 +14,7 @@ import laspy
 import numpy as np
 import pytest
 
+from tests.flows.helpers import store_whole
 from zvec_core.cloud import PointCloud
 from zvec_core.io import write_cloud
 
@@ -137,20 +138,6 @@ def _corpus(tmp: Path):
     ]
 
 
-def _store_is_clean(store: Path) -> None:
-    """No temporary file anywhere (``NAME.tmp-<host>-<pid>-<rand>``), and every artifact
-    there complete: its record present and every file matching its checksum."""
-    from zvec_core.store import RECORD, ArtifactStore
-
-    if not store.is_dir():
-        return
-    stray = [p for p in store.rglob("*") if ".tmp" in p.name]
-    assert not stray, stray
-    st = ArtifactStore(str(store))
-    for folder in (p for p in store.glob("*/*") if p.is_dir()):
-        assert (folder / RECORD).is_file() and st.verify(folder.name), folder
-
-
 def _build() -> dict:
     import tempfile
 
@@ -188,7 +175,7 @@ def test_bad_input_is_refused_in_one_line_or_honestly_empty(name, tmp_path, caps
         main(argv)
     out = capsys.readouterr()
     assert "Traceback" not in out.out + out.err
-    _store_is_clean(tmp_path / "store")
+    store_whole(tmp_path / "store")
     after = {p.relative_to(tmp_path).as_posix(): p.read_bytes() for p in tmp_path.rglob("*")
              if p.is_file() and not p.relative_to(tmp_path).as_posix().startswith(("run/", "store/"))}
     assert after == before  # the inputs (and a file in OUT's place) untouched

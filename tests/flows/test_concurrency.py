@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from tests.contract import check_run
-from zvec_core.store import ArtifactStore
+from tests.flows.helpers import run_files, store_whole
 from zvec_core.synth import GarageConfig, make_garage, save_scan
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -25,21 +25,6 @@ def scan(tmp_path_factory):
     g = make_garage(GarageConfig(seed=11, size=(16.0, 12.0), cars=4, points=300_000,
                                  surface_density=20))
     return save_scan(g, tmp_path_factory.mktemp("garage") / "g.laz")["scan"]
-
-
-def _files(run: Path) -> dict[str, bytes]:
-    return {p.relative_to(run).as_posix(): p.read_bytes() for p in sorted(run.rglob("*"))
-            if p.is_file() and p.name not in ("manifest.json", "report.html")}
-
-
-def _store_whole(store: Path) -> int:
-    """Every artifact complete and matching its checksums, no temporary left; their number."""
-    st = ArtifactStore(str(store))
-    folders = [p for p in store.glob("*/*") if p.is_dir()]
-    assert not [p for p in store.rglob("*") if ".tmp" in p.name]
-    for folder in folders:
-        assert st.verify(folder.name), folder
-    return len(folders)
 
 
 def _env() -> dict:
@@ -65,8 +50,8 @@ def test_two_runs_in_threads_share_one_store(scan, tmp_path):
         m1, m2 = pool.map(one, ["a", "b"])
     assert m1["summary"]["completed"] == m2["summary"]["completed"] >= 3
     assert m1["summary"]["failed"] == m2["summary"]["failed"] == 0
-    assert _files(tmp_path / "a") == _files(tmp_path / "b")
-    n = _store_whole(store)
+    assert run_files(tmp_path / "a") == run_files(tmp_path / "b")
+    n = store_whole(store)
     # one artifact per stage and vehicle, not two: the runs shared them (the scan, its
     # preprocessing and segmentation; the normalize batch; each vehicle's canonical and
     # completed clouds; the run directory's files)
@@ -81,8 +66,8 @@ def test_two_processes_share_one_store_and_a_second_run_into_the_same_out_is_ref
     out_a, err_a = a.communicate(timeout=600)
     out_b, err_b = b.communicate(timeout=600)
     assert a.returncode == 0 and b.returncode == 0, (err_a, err_b)
-    assert _files(tmp_path / "a") == _files(tmp_path / "b")
-    _store_whole(store)
+    assert run_files(tmp_path / "a") == run_files(tmp_path / "b")
+    store_whole(store)
     # two runs into one OUT: the second, started while the first holds OUT's lock, is
     # refused in one line before it writes anything; OUT ends as the first's whole run
     import time
@@ -103,7 +88,7 @@ def test_two_processes_share_one_store_and_a_second_run_into_the_same_out_is_ref
     assert len(lines) == 1 and "in use by another run" in lines[0], err_d
     assert not (tmp_path / "s3").exists()  # refused before its store was touched
     check_run(tmp_path / "c")
-    assert _files(tmp_path / "c") == _files(tmp_path / "a")
+    assert run_files(tmp_path / "c") == run_files(tmp_path / "a")
     assert json.loads((tmp_path / "c" / "manifest.json").read_text())["summary"]["failed"] == 0
 
 
@@ -141,4 +126,4 @@ def test_two_different_scans_share_only_what_their_keys_match(scan, tmp_path):
     assert len(first & {p.parent.name for p in store.glob("*/*/info.json")}) == m1["summary"]["completed"]
     m3 = scan_flow(str(scan), str(tmp_path / "a2"), None, str(store))
     assert all(d["cache"] == "hit" for d in m3["instances"] if d["status"] == "completed")
-    assert _files(tmp_path / "a") == _files(tmp_path / "a2")
+    assert run_files(tmp_path / "a") == run_files(tmp_path / "a2")

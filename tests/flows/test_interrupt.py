@@ -9,7 +9,6 @@ PREFECT_API_URL, to show that it is stopped too. Times to exit are printed, not 
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -19,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from flows.local_prefect import LocalPrefect
+from tests.flows.helpers import run_files
 from zvec_core.runlock import lock_path
 from zvec_core.synth import GarageConfig, make_garage, save_scan
 
@@ -45,8 +45,7 @@ def world(tmp_path_factory):
 
 def _outputs(run: Path) -> dict[str, bytes]:
     """Every file of a run directory, the manifest without its timings and cache fields."""
-    files = {p.relative_to(run).as_posix(): p.read_bytes() for p in sorted(run.rglob("*"))
-             if p.is_file() and p.name not in ("manifest.json", "report.html")}
+    files = run_files(run)
     doc = json.loads((run / "manifest.json").read_text())
     for inst in doc["instances"]:
         inst.pop("cache", None)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from tests.contract import check_run
+from tests.flows.helpers import run_files
 from zvec_core.io import read_cloud
 from zvec_core.synth import GarageConfig, make_garage, save_scan
 
@@ -47,11 +48,6 @@ def _copied_store(reference, tmp_path: Path) -> Path:
     return Path(shutil.copytree(reference[2], tmp_path / "store"))
 
 
-def _files(run: Path) -> dict[str, bytes]:
-    return {p.relative_to(run).as_posix(): p.read_bytes() for p in sorted(run.rglob("*"))
-            if p.is_file() and p.name not in ("manifest.json", "report.html")}
-
-
 def test_end_to_end_then_all_cached_and_identical(garage, reference, tmp_path):
     from flows.scan import scan_flow
 
@@ -73,8 +69,119 @@ def test_end_to_end_then_all_cached_and_identical(garage, reference, tmp_path):
 
     m2 = scan_flow(str(scan), str(tmp_path / "run2"), None, store)
     assert all(d["cache"] == "hit" for d in m2["instances"] if d["status"] == "completed")
+    stages = ("load", "preprocess", "segment", "normalize", "complete")
+    # the stage timeline: every stage computed in the first run, taken from the store in the second
+    assert [m1["stages"][k]["cache"] for k in stages] == ["miss"] * 5
+    assert [m2["stages"][k]["cache"] for k in stages] == ["hit"] * 5
+    assert all(m2["stages"][k]["wall_seconds"] >= 0 for k in stages)
     assert sum(d["status"] == "completed" for d in m2["instances"]) >= 5
-    assert _files(run1) == _files(tmp_path / "run2")  # byte-identical outputs
+    assert run_files(run1) == run_files(tmp_path / "run2")  # byte-identical outputs
+
+
+def test_report_shows_every_vehicle_with_valid_pictures_and_works_offline(reference):
+    """report.html of a run: a table row and a section with its figure per vehicle, the
+    rejected ones with their reason, every picture a valid PNG, every link and script a
+    file of the run directory (no URL anywhere), and the 3D views' data the vehicles' points."""
+    from html.parser import HTMLParser
+
+    import cv2
+    from scipy.spatial import cKDTree
+
+    from zvec_core.report import summary_markdown
+    from zvec_core.viewer import VEHICLE_POINTS, _plotly_source, read_data
+
+    m, run, _ = reference
+    page = (run / "report.html").read_text()
+
+    class Links(HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.refs, self.ids, self.rows, self._row, self._table = [], set(), {}, None, []
+
+        def handle_starttag(self, tag, attrs):
+            a = dict(attrs)
+            self.ids.add(a.get("id"))
+            if tag == "table":
+                self._table.append(a.get("id"))
+            self.refs += [(tag, a[k]) for k in ("src", "href") if a.get(k)]
+            if tag == "tr":
+                self._row = []
+            if tag == "td" and self._row is not None:
+                self._row.append("")
+
+        def handle_data(self, data):
+            if self._row:
+                self._row[-1] += data.strip()
+
+        def handle_endtag(self, tag):
+            if tag == "tr" and self._row:
+                self.rows.setdefault(self._table[-1], []).append(self._row)
+            if tag == "tr":
+                self._row = None
+            if tag == "table":
+                self._table.pop()
+
+    p = Links()
+    p.feed(page)
+    vehicles = [d for d in m["instances"] if d["status"] != "rejected"]
+    rejected = [d for d in m["instances"] if d["status"] == "rejected"]
+    assert len(vehicles) >= 5 and rejected  # the garage has candidates that are not vehicles
+    table = {int(r[0]): r for r in p.rows["vehicles"]}
+    assert sorted(table) == sorted(d["id"] for d in vehicles)
+    for d in vehicles:
+        assert table[d["id"]][1] == d["status"] and f"vehicle-{d['id']}" in p.ids
+        assert ("img", d["files"]["picture"]) in p.refs
+    assert {r[0]: r[1] for r in p.rows["rejected"]} == {f"x{d['id']}": d["reason"] for d in rejected}
+    assert not re.search(r"\b(?:https?|ftp|wss?):|\bwww\.", page), "a URL in the page"
+    images = [ref for tag, ref in p.refs if tag == "img"]
+    assert len(images) == 2 + len(vehicles)  # the two BEV pictures, one figure per vehicle
+    for tag, ref in p.refs:
+        if ref.startswith("#"):
+            assert ref[1:] in p.ids, ref
+            continue
+        assert not ref.startswith("/") and (run / ref).is_file(), ref
+    for ref in images:
+        data = (run / ref).read_bytes()
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and img is not None and min(img.shape[:2]) >= 100, ref
+    assert (run / "viewer" / "plotly.min.js").read_bytes() == _plotly_source().read_bytes()
+    for d in vehicles:  # the 3D view of each vehicle: its completed points, kinds and confidences
+        done = read_cloud(run / d["files"]["completed"])
+        view = read_data(run / d["files"]["view3d"])
+        assert view["n"] == min(len(done), VEHICLE_POINTS)
+        # every point shown lies within the 1 mm quantisation of a completed point of its kind
+        dist, near = cKDTree(done.world).query(view["xyz"])
+        assert dist.max() <= 1e-3
+        np.testing.assert_array_equal(view["kind"] == 2, done.attributes["completed"][near] == 1)
+        gen = view["kind"] == 2
+        np.testing.assert_allclose(view["conf"][gen], done.attributes["confidence"][near][gen], atol=0.5 / 255 + 1e-6)
+        if len(done) <= VEHICLE_POINTS:  # all of them
+            assert len(np.unique(near)) == len(done)
+    scene = read_data(run / m["files"]["viewer"])
+    assert set(np.unique(scene["kind"])) == {0, 1, 2}
+    md = summary_markdown(run, m)
+    assert all(f"\n| {d['id']} | {d['status']} |" in md for d in m["instances"])
+    assert md.rstrip().endswith(f"`{run / 'report.html'}`")
+
+
+def test_robustness_of_a_runs_vehicle_goes_into_its_report(reference, tmp_path, capsys):
+    import shutil
+
+    from zvec_core.cli import main
+
+    m, run, _ = reference
+    copy = Path(shutil.copytree(run, tmp_path / "run"))
+    v = next(d for d in m["instances"] if d["status"] == "completed")
+    with pytest.raises(SystemExit) as info:
+        main(["robustness", str(copy / v["files"]["partial"]), "--report", str(copy), "--json"])
+    assert info.value.code in (0, None)
+    res = json.loads(capsys.readouterr().out)
+    doc = json.loads((copy / "robustness.json").read_text())
+    assert [r[0] for r in doc["rows"]] == ["50 %", "25 %", "10 %", "5 %", "1 %"]
+    assert [r[1] for r in doc["rows"]] == [res[k]["vs_raw_down"] for k in ("0.5", "0.25", "0.1", "0.05", "0.01")]
+    assert doc["kl_noise_floor"] == res["kl_noise_floor"]
+    page = (copy / "report.html").read_text()
+    assert 'id="robustness"' in page and f"{res['0.5']['vs_raw_down']:.3g}" in page
 
 
 def test_config_change_recomputes_that_stage_and_after(garage, tmp_path):
@@ -206,7 +313,7 @@ def test_gpu_pool_fanout_through_a_served_deployment(garage, reference, tmp_path
     # across the fan-out paths), the manifest alike but for timings and the fan-out named
     local, local_run, local_store = reference
     assert local["summary"]["completed"] == m["summary"]["completed"]
-    f1, f2 = _files(tmp_path / "run"), _files(local_run)
+    f1, f2 = run_files(tmp_path / "run"), run_files(local_run)
     f1.pop(".zvec-outputs.json"), f2.pop(".zvec-outputs.json")  # its key holds the config
     assert f1 == f2
     a = _manifest_without_timings(tmp_path / "run", tmp_path / "run", tmp_path / "store")
@@ -221,12 +328,24 @@ def test_zvec_run_command(garage, tmp_path, capsys):
     from zvec_core.cli import main
 
     _, scan = garage
-    with pytest.raises(SystemExit) as info:
-        main(["run", str(scan), "--out", str(tmp_path / "run"), "--store", str(tmp_path / "store")])
-    out = capsys.readouterr().out
+    with pytest.raises(SystemExit) as info:  # --verbose after the command, where users put it
+        main(["run", str(scan), "--out", str(tmp_path / "run"), "--store", str(tmp_path / "store"), "--verbose"])
+    captured = capsys.readouterr()
+    out = captured.out
     assert info.value.code in (0, None)
-    assert "vehicles completed" in out and "report.html" in out
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    # the summary: the stage table, the table of every vehicle (--verbose), the report last
+    assert all(re.search(rf"\b{st}\b.*\b(hit|miss)\b", out) for st in ("load", "preprocess", "segment", "complete"))
+    vehicles = [d for d in manifest["instances"] if d["status"] != "rejected"]
+    assert all(re.search(rf"│ +{d['id']} │ {d['status']}", out) for d in vehicles)
+    assert "vehicles completed" in out
+    assert out.rstrip().splitlines()[-1] == f"report: {tmp_path / 'run' / 'report.html'}"
+    assert "stage preprocess" in captured.err  # --verbose: the run's log lines on stderr
     assert (tmp_path / "run" / "report.html").is_file()
+    with pytest.raises(SystemExit) as info:  # --quiet: the report's path and nothing else
+        main(["--quiet", "run", str(scan), "--out", str(tmp_path / "quiet"), "--store", str(tmp_path / "store")])
+    assert info.value.code in (0, None)
+    assert capsys.readouterr().out == f"report: {tmp_path / 'quiet' / 'report.html'}\n"
     # zvec eval on the run directory scores it against the generator's truth
     with pytest.raises(SystemExit) as info:
         main(["eval", str(tmp_path / "run"), "--truth", str(scan), "--json"])
@@ -328,14 +447,14 @@ def test_rerun_into_a_new_folder_copies_the_run_directory_from_the_store(garage,
     monkeypatch.setattr(tasks.outputs, "recompose", boom)
     monkeypatch.setattr(tasks.outputs, "save_vehicle", boom)
     m2 = scan_flow(str(scan), str(tmp_path / "nightly"), None, store)
-    assert _files(tmp_path / "first") == _files(tmp_path / "nightly")
+    assert run_files(tmp_path / "first") == run_files(tmp_path / "nightly")
     assert m2["summary"] == {**m1["summary"], "cache_hits": m1["summary"]["completed"]}
     assert m2["store"] == store and m2["input"]["path"] == str(scan)
     check_run(tmp_path / "nightly")
     (tmp_path / "nightly" / "scene_completed.laz").write_bytes(b"damaged")
     monkeypatch.undo()
     scan_flow(str(scan), str(tmp_path / "nightly"), None, store)  # damaged OUT: copied again
-    assert _files(tmp_path / "first") == _files(tmp_path / "nightly")
+    assert run_files(tmp_path / "first") == run_files(tmp_path / "nightly")
 
 
 def test_zvec_retry_redoes_the_failed_or_named_vehicles_only(garage, tmp_path, monkeypatch, capsys):
@@ -630,7 +749,7 @@ def test_damaged_or_deleted_artifacts_of_every_stage_are_detected_and_recomputed
     (done[1] / "cloud.parquet").write_bytes(data[:100])
     m2 = scan_flow(str(scan), str(tmp_path / "r2"), None, str(store))
     assert m2["summary"]["failed"] == 0
-    assert _files(reference[1]) == _files(tmp_path / "r2")
+    assert run_files(reference[1]) == run_files(tmp_path / "r2")
     st = ArtifactStore(str(store))
     for folder in (p for p in store.glob("*/*") if p.is_dir()):
         assert st.verify(folder.name), folder
@@ -665,7 +784,7 @@ def test_an_artifact_of_an_older_stage_code_version_is_not_used(garage, referenc
     assert len(after["transform.json"]) == 2 * n  # every vehicle normalised again, new keys
     assert after["info.json"] == before["info.json"]  # the same points: the same completions
     assert m2["summary"]["completed"] == n
-    f1, f2 = _files(reference[1]), _files(tmp_path / "r2")
+    f1, f2 = run_files(reference[1]), run_files(tmp_path / "r2")
     assert f1.pop(".zvec-outputs.json") != f2.pop(".zvec-outputs.json")  # made from other keys …
     assert f1 == f2  # … the same files
 
@@ -701,5 +820,5 @@ def test_same_input_same_output_from_scratch_with_one_or_two_worker_threads(gara
     assert m["summary"]["completed"] >= 5
     assert all(d["cache"] == "miss" for d in m["instances"] if d["status"] == "completed")
     _, r2, s2 = reference
-    assert _files(run) == _files(r2)
+    assert run_files(run) == run_files(r2)
     assert _manifest_without_timings(run, run, store) == _manifest_without_timings(r2, r2, s2)

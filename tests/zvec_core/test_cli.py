@@ -292,3 +292,101 @@ def test_info_counts_the_points_it_dropped(tmp_path):
     assert re.search(r"dropped\s+│ 2 with NaN or infinite coordinates", result.output)
     result = runner.invoke(app, ["info", str(path), "--json"])
     assert json.loads(result.output)["dropped_non_finite"] == 2
+
+
+def _commands():
+    import typer.main
+
+    def walk(group, prefix=()):
+        for name, sub in group.commands.items():
+            if hasattr(sub, "commands"):
+                yield from walk(sub, prefix + (name,))
+            else:
+                yield prefix + (name,), sub
+
+    return list(walk(typer.main.get_command(app)))
+
+
+def test_every_command_has_an_example_that_parses():
+    """``--help`` of every command ends its text with an example, and the example is a
+    valid command line of that command (its options exist, its values have their types)."""
+    import shlex
+
+    commands = _commands()
+    assert len(commands) == 16
+    for path, command in commands:
+        result = runner.invoke(app, [*path, "--help"], terminal_width=200)
+        m = re.search(r"Example: (zvec [^\n│]*)", result.output)
+        assert result.exit_code == 0 and m, path
+        words = shlex.split(m.group(1).strip())
+        assert words[1:1 + len(path)] == list(path)
+        command.make_context(" ".join(path), words[1 + len(path):])  # raises if it does not parse
+
+
+def test_config_show_units_and_a_file_with_an_unknown_or_mistyped_key(tmp_path, capsys, monkeypatch):
+    from zvec_core import cli
+
+    monkeypatch.setattr(cli.console, "width", 200)  # one line per setting
+    code, stdout, _ = run_main(["config", "show"], capsys)
+    assert code in (0, None)
+    assert re.search(r"preprocess\.planes\.ransac_threshold +│ 0\.02 +│ m +│ RANSAC inlier distance", stdout)
+    assert re.search(r"preprocess\.planes\.ransac_iterations +│ 500 +│ +│ RANSAC hypotheses", stdout)
+    (tmp_path / "bad.toml").write_text("[segment]\nresolutoin = 0.1\n")
+    code, stdout, stderr = run_main(["config", "show", "--config", str(tmp_path / "bad.toml")], capsys)
+    assert code == 2 and stderr.count("\n") == 1 and "unknown setting segment.resolutoin" in stderr
+    assert str(tmp_path / "bad.toml") in stderr
+    (tmp_path / "bad.yaml").write_text("filter:\n  h_min: tall\n")
+    code, _, stderr = run_main(["config", "show", "--config", str(tmp_path / "bad.yaml")], capsys)
+    assert code == 2 and stderr.count("\n") == 1 and "bad setting filter.h_min" in stderr
+
+
+def test_run_progress_is_plain_lines_off_a_terminal_and_silent_when_quiet(capsys):
+    """Off a terminal (a CI log) the run's progress is plain lines: one per stage, and a
+    bar's line at the start and at each quarter; --quiet prints none of it."""
+    import logging
+    from pathlib import Path
+
+    from zvec_core import cli
+    from zvec_core.progress import report
+
+    def record(msg):
+        return logging.makeLogRecord({"msg": msg, "levelno": logging.INFO, "name": "prefect.flow_runs"})
+
+    cli._VERBOSITY["level"] = 1
+    with cli._RunProgress(Path("g.laz"), "running the scan flow") as display:
+        display.emit(record("stage preprocess"))
+        for done in range(11):
+            report("complete", done, 10)
+        display.emit(record("vehicle 3 failed"))  # other records: not shown
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "running the scan flow…"
+    assert re.fullmatch(r"\[ +\d+\.\d s\] g\.laz: preprocessing", lines[1])
+    assert [ln.strip() for ln in lines[2:]] == [f"vehicles completed: {n} of 10" for n in (0, 3, 5, 8, 10)]
+    # on a terminal: a rich display with a bar per task, M/N counts (drawn into a buffer here)
+    import io
+
+    from rich.console import Console
+
+    screen = io.StringIO()
+    terminal = Console(file=screen, force_terminal=True, width=120, color_system=None)
+    original, cli.console = cli.console, terminal
+    try:
+        with cli._RunProgress(Path("g.laz"), "running") as display:
+            assert display.live
+            display.emit(record("stage complete"))
+            report("read", 3_000_000, 3_000_000)
+            for done in range(11):
+                report("complete", done, 10)
+    finally:
+        cli.console = original
+    drawn = screen.getvalue()
+    assert "g.laz: completing the vehicles" in drawn
+    assert re.search(r"vehicles completed .*10/10", drawn) and re.search(r"points read .*3000000/3000000", drawn)
+    cli._VERBOSITY["level"] = 0
+    try:
+        with cli._RunProgress(Path("g.laz"), "running") as display:
+            display.emit(record("stage preprocess"))
+            report("complete", 10, 10)
+    finally:
+        cli._VERBOSITY["level"] = 1
+    assert capsys.readouterr().out == ""

@@ -247,17 +247,34 @@ def test_min_confidence_drops_only_the_less_trusted_points(side_view):
     assert (some.confidence[some.generated] >= 0.2).all()
 
 
-def test_vehicle_picture_shades_generated_points_by_confidence():
-    from zvec_core.figures import vehicle_picture
+def test_vehicle_figure_shades_by_confidence_and_shows_the_nearest_point():
+    from zvec_core.figures import MEASURED, panel_pixel, panel_size, render_view, spans, vehicle_figure
 
-    pts = np.array([[-0.3, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, 0.2, 0.1], [0.0, 0.2, 0.1]])
-    gen = np.array([True, True, True, False])  # the last two coincide: measured drawn on top
-    img = vehicle_picture(pts, gen, size=240, confidence=np.array([0.0, 1.0, 1.0, 1.0]))
+    pts = np.array([[-0.3, 0.0, 0.0], [0.3, 0.0, 0.0],
+                    [0.0, 0.1, 0.1], [0.0, 0.1, -0.1]])  # the last two: one pixel in the side view
+    gen = np.array([True, True, True, False])
+    conf = np.array([0.0, 1.0, 1.0, 1.0])
+    span = spans(pts)
+    colours = np.array([[250, 222, 190], [215, 85, 0], [215, 85, 0], MEASURED], float)
+    side = render_view(pts, colours, "side", span, radius=0)
+    assert side.shape[:2] == panel_size("side", span)
+    (r0, r1, r2), (c0, c1, c2) = panel_pixel("side", pts[:3], span)
+    # the side view looks along -z: the generated point at z = +0.1 hides the measured one
+    # behind it; depth shading leaves the nearest points at full colour, the farthest at 60 %
+    assert tuple(side[r2, c2]) == (215, 85, 0)
+    assert tuple(side[r0, c0]) == tuple(np.rint([250 * 0.8, 222 * 0.8, 190 * 0.8]).astype(int))
+    end = render_view(pts[[2, 3]], colours[[2, 3]], "end", span, radius=0)  # both seen, apart
+    assert (end != 255).any(axis=2).sum() == 2
 
-    def side(p):  # pixel of a point in the side (x–y) panel
-        return int((0.5 - p[1] / 1.1) * 119), int((p[0] + 0.55) / 1.1 * 239)
+    img = vehicle_figure(pts, gen, conf)  # two rows (measured, completed) of three views
+    assert img.dtype == np.uint8 and img.ndim == 3
+    greens = (np.abs(img.astype(int) - MEASURED).max(axis=2) <= 40).sum()
+    oranges = (np.abs(img.astype(int) - [215, 85, 0]).max(axis=2) <= 50).sum()
+    pale = (np.abs(img.astype(int) - [250, 222, 190]).max(axis=2) <= 50).sum()
+    # the measured point: 9 px in each of the top row's three views and in two of the
+    # bottom row's (the side view hides it); generated points only in the bottom row
+    assert greens == 5 * 9 and oranges > 0 and pale > 0
+    plain = vehicle_figure(pts, gen)  # without confidence: every generated point deep orange
+    assert (np.abs(plain.astype(int) - [250, 222, 190]).max(axis=2) <= 20).sum() == 0
 
-    low, high, measured = (tuple(img[side(p)]) for p in pts[[0, 1, 3]])
-    assert low == (250, 222, 190) and high == (215, 85, 0) and measured == (20, 150, 60)
-    plain = vehicle_picture(pts, gen, size=240)  # without confidence: all generated deep orange
-    assert tuple(plain[side(pts[0])]) == (215, 85, 0)
+

@@ -28,6 +28,7 @@ import numpy as np
 from ..cloud import PointCloud
 from ..errors import CorruptFileError, InputError
 from ._common import atomic_write, read_head
+from ..progress import report
 
 LAS_MAGIC = b"LASF"
 _COORDS = ("X", "Y", "Z")
@@ -88,6 +89,27 @@ def _check_chunk_table(path: Path, header: laspy.LasHeader) -> None:
         raise CorruptFileError("LAZ chunk table is damaged or missing (truncated?)", path)
 
 
+_READ_CHUNK = 2_000_000  # points per read: the progress bar moves every ~0.5 s of LAZ decoding
+
+
+def _read_points(reader, claimed: int):
+    """The file's point records, read in chunks into one array with the progress told
+    (:mod:`zvec_core.progress`); fewer than ``claimed`` if the file ends early."""
+    if claimed <= _READ_CHUNK:
+        return reader.read_points(claimed)
+    header = reader.header
+    records = np.empty(claimed, header.point_format.dtype())
+    n = 0
+    while n < claimed:
+        chunk = reader.read_points(min(_READ_CHUNK, claimed - n))
+        if len(chunk) == 0:
+            break
+        records[n:n + len(chunk)] = chunk.array
+        n += len(chunk)
+        report("read", n, claimed)
+    return laspy.ScaleAwarePointRecord(records[:n], header.point_format, header.scales, header.offsets)
+
+
 def read_las(path: Path) -> PointCloud:
     head = read_head(path, 375)
     if head[:4] != LAS_MAGIC:
@@ -102,7 +124,7 @@ def read_las(path: Path) -> PointCloud:
             compressed = compressed or header.are_points_compressed
             if header.are_points_compressed and claimed:  # no points: nothing to decode
                 _check_chunk_table(path, header)
-            points = reader.read_points(claimed)
+            points = _read_points(reader, claimed)
     except InputError:
         raise
     except Exception as exc:  # laspy/lazrs raise a variety of types on damaged files
