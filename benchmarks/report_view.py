@@ -157,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
                     tab.js(f"zvecSelect({json.dumps(first)})")
                     title = first.replace("_", " ")
                 else:
-                    title = "scene"
+                    title = "scene"  # drawn when the viewer comes into sight
+                    tab.js("document.getElementById('viewer').scrollIntoView()")
                 drawn = _wait_viewer(tab, title)
                 rect = tab.js("(() => { const r = document.getElementById('viewer').getBoundingClientRect();"
                               " return {x: r.left + window.scrollX, y: r.top + window.scrollY, width: r.width, height: r.height}; })()")

@@ -36,6 +36,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from tasks.outputs import write_outputs
 from tasks.stages import (
     complete_instance,
+    complete_key,
     fresh,
     load_scan,
     normalize_instances,
@@ -295,11 +296,7 @@ def _complete(st: ArtifactStore, canon: dict[int, str], conf: dict, cfg: RunConf
     progress = create_progress_artifact(0.0, description="vehicles completed")
     vehicles, failed, items = {}, {}, []
     for iid, ck in canon.items():
-        meta = st.meta(ck)  # the ground under the vehicle is an input of its completion
-        # … and so is its view: one seen at one end only is kept as measured (tasks.stages)
-        view = ("view=end",) if meta.get("view") == "end" else ()
-        key = stage_key("complete", conf["complete"], meta["points_sha256"], repr(meta.get("ground_y")),
-                        *view)
+        key = complete_key(conf["complete"], st.meta(ck))  # its points, ground and view
         vehicles[iid] = {"id": iid, "canon_key": ck, "done_key": None, "cache": "miss"}
         items.append({"id": iid, "key": key, "canon_key": ck, "force": iid in redo})
 

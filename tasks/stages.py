@@ -125,7 +125,7 @@ def fresh(task_fn, store: ArtifactStore, key: str):
       retry_condition_fn=retry_unless_bad_input)
 def load_scan(store_url: str, key: str, path: str) -> str:
     """The scan as Parquet in the store (key = hash of the file's bytes)."""
-    from zvec_core.io import format_of, read_cloud
+    from zvec_core.io import check_extent, format_of, read_cloud
 
     store = ArtifactStore(store_url)
     t0 = time.perf_counter()
@@ -135,23 +135,6 @@ def load_scan(store_url: str, key: str, path: str) -> str:
                                       "dropped_non_finite": int(cloud.meta.get("dropped_non_finite", 0)),
                                       "format": format_of(path), "seconds": time.perf_counter() - t0})
     return key
-
-
-# the widest scan a run takes: a garage level is well under 1 km across; 10 km at 5 cm is a
-# 200 000-pixel-wide bird's-eye view — a scan wider is in the wrong unit or has a stray point
-MAX_EXTENT_M = 10_000.0
-
-
-def check_extent(cloud, path) -> None:
-    """Refuse a scan wider than :data:`MAX_EXTENT_M` (an InputError naming the file) before
-    any stage allocates a raster for it."""
-    from zvec_core.errors import InputError
-
-    span = np.ptp(cloud.xyz, axis=0) if len(cloud) else np.zeros(3)
-    if float(span.max()) > MAX_EXTENT_M:
-        raise InputError(
-            f"the points span {span[0]:.3g} × {span[1]:.3g} × {span[2]:.3g} m, wider than any "
-            f"garage ({MAX_EXTENT_M:,.0f} m at most): wrong units, or stray points far away?", path)
 
 
 @task(name="preprocess", cache_key_fn=_key)
@@ -258,6 +241,14 @@ def _end_view_heading(stats: dict, ground) -> np.ndarray:
 # what the manifest says of a vehicle seen at one end only (nothing generated for it)
 END_VIEW_NOTE = ("one end seen only: kept as measured, nothing generated — its length, and so "
                  "where its other end is, cannot be told from one end")
+
+
+def complete_key(config: dict, meta: dict) -> str:
+    """The key of one vehicle's completion, from its canonical artifact's ``meta``: what
+    :func:`complete_instance` reads besides the points — the ground under the vehicle, and
+    its view (one seen at one end only is kept as measured, with :data:`END_VIEW_NOTE`)."""
+    view = ("view=end",) if meta.get("view") == "end" else ()
+    return stage_key("complete", config, meta["points_sha256"], repr(meta.get("ground_y")), *view)
 
 
 @task(name="complete", cache_key_fn=_key, retries=2, retry_delay_seconds=5,

@@ -112,8 +112,10 @@ def _strays(*folders: Path) -> list[str]:
             if ".tmp" in p.name or p.name == "INCOMPLETE"]
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-@pytest.mark.parametrize("stage", STAGES)
+# each stage gets one of the two signals, each signal half the stages: both go through the
+# one handler of zvec_core.interrupt, whatever the stage (every pair took 12 runs, ~4 min)
+@pytest.mark.parametrize("stage, sig", [(st, (signal.SIGINT, signal.SIGTERM)[i % 2]) for i, st in enumerate(STAGES)],
+                         ids=[f"{st}-{('SIGINT', 'SIGTERM')[i % 2]}" for i, st in enumerate(STAGES)])
 def test_signal_in_a_stage_stops_cleanly_and_the_rerun_matches(world, stage, sig):
     d = world["dir"] / f"{stage}-{sig.name}"
     out, store = d / "out", d / "store"

@@ -96,19 +96,42 @@ def test_ramps_and_confidence():
     assert vehicle_confidence(_stats(width=1.3), CFG) == 0.0
     assert vehicle_confidence(_stats(length=4.123456, width=1.43), CFG) == round(
         vehicle_confidence(_stats(length=4.123456, width=1.43), CFG), 4)
+    # rounded to 4 places: ρ = 0.5 gives 5/6
+    assert vehicle_confidence(_stats(elevated_fraction=0.5), CFG) == 0.8333
+    assert vehicle_confidence(end.model_copy(update={"elevated_fraction": 0.5}), CFG) == 0.4167
+    # an end view's across membership falls from 2.5 m to w_max 2.7 m; h_max is still full
+    assert vehicle_confidence(end.model_copy(update={"length": 2.6}), CFG) == 0.25
+    assert vehicle_confidence(end.model_copy(update={"height": CFG.h_max}), CFG) == 0.5
+    assert vehicle_confidence(_stats(height=CFG.h_max), CFG) == 1.0
 
 
-@pytest.mark.parametrize("angle", [0.0, 30.0, 90.0, 123.0])
-def test_footprint_of_a_rotated_rectangle(angle):
-    g = np.stack(np.meshgrid(np.linspace(-2.25, 2.25, 46), np.linspace(-0.9, 0.9, 19)), -1).reshape(-1, 2)
+def test_end_view_bounds():
+    """Seen at one end: as wide as a vehicle (w_min–w_max across, both included) and from
+    end_view_min_depth up to, not including, w_min deep (w_min deep is a full view)."""
+    from zvec_core.instances import is_end_view
+
+    assert is_end_view(_stats(length=CFG.w_min, width=1.0), CFG)
+    assert is_end_view(_stats(length=CFG.w_max, width=CFG.end_view_min_depth), CFG)
+    assert not is_end_view(_stats(length=2.0, width=CFG.w_min), CFG)
+    assert not is_end_view(_stats(length=2.0, width=CFG.end_view_min_depth - 0.01), CFG)
+    assert not is_end_view(_stats(length=CFG.w_max + 0.01, width=1.0), CFG)
+    assert not is_end_view(_stats(length=CFG.w_min - 0.01, width=1.0), CFG)
+
+
+@pytest.mark.parametrize("grid", [(24, 10), (46, 19)], ids=["240 points", "874 points"])
+@pytest.mark.parametrize("angle", [0.0, 30.0, 90.0, 123.0, 170.0])
+def test_footprint_of_a_rotated_rectangle(angle, grid):
+    g = np.stack(np.meshgrid(np.linspace(-2.25, 2.25, grid[0]), np.linspace(-0.9, 0.9, grid[1])), -1).reshape(-1, 2)
     a = np.radians(angle)
     rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-    xy = g @ rot.T + [10.0, -4.0]
+    xy = g @ rot.T + [110.0, -54.0]  # far from the origin: the centre is the rectangle's own
     length, width, centre, yaw = footprint(xy)
-    # fewer than 500 points: the rectangle's own extents, no trimming
-    assert length == pytest.approx(4.5, abs=1e-3) and width == pytest.approx(1.8, abs=1e-3)
-    assert centre == pytest.approx((10.0, -4.0), abs=1e-3)
-    assert min(abs(yaw - angle % 180), 180 - abs(yaw - angle % 180)) < 0.5 and 0 <= yaw < 180
+    # fewer than 500 points: the rectangle's own extents; from 500 the trimmed box (0.2 % of
+    # a uniform grid's edge rows is within a grid step)
+    tol = 1e-3 if len(xy) < 500 else 0.1
+    assert length == pytest.approx(4.5, abs=tol) and width == pytest.approx(1.8, abs=tol)
+    assert centre == pytest.approx((110.0, -54.0), abs=1e-3)
+    assert min(abs(yaw - angle % 180), 180 - abs(yaw - angle % 180)) < 0.3 and 0 <= yaw < 180
 
 
 def test_footprint_trims_stray_points_of_large_instances():

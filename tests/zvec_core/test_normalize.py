@@ -239,3 +239,65 @@ def test_a_given_heading_replaces_the_heading_rules_and_inverts_exactly(rng):
     assert np.ptp(plain, axis=0)[0] == pytest.approx(1.0)  # without it, X is the 2 m width
     with pytest.raises(ValueError, match="no component in the ground plane"):
         normalize(pts, heading=np.array([0.0, 0.0, 1.0]))
+
+
+def _outline(rng, deg: float, n: int = 4000) -> np.ndarray:
+    """Points on the four sides of a 4.6 × 1.8 m footprint (a vehicle's sides and end faces
+    seen from above) whose long axis is at ``deg``°."""
+    t = rng.uniform(-1, 1, n)
+    side = rng.integers(0, 4, n)
+    x = np.where(side < 2, 2.3 * t, np.where(side == 2, 2.3, -2.3))
+    y = np.where(side < 2, np.where(side == 0, 0.9, -0.9), 0.9 * t)
+    a = np.radians(deg)
+    return np.c_[x, y] @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+
+
+def test_sharpness_refinement_finds_the_heading_to_a_tenth_of_a_degree_with_positive_x():
+    """From a start 3.57° off — either sign of the long axis, or the short axis — the peak
+    search lands within one 0.1° step of the true long axis, and returns it pointing to +X."""
+    from zvec_core.normalize import _refine_by_sharpness
+
+    rng = np.random.default_rng(11)
+    for deg in (30.0, 150.0, 91.0):
+        q = _outline(rng, deg)
+        true = np.array([np.cos(np.radians(deg)), np.sin(np.radians(deg))])
+        true = true if true[0] > 0 else -true
+        for start_deg in (deg + 3.57, deg + 180 + 3.57, deg + 90 + 3.57):
+            start = np.array([np.cos(np.radians(start_deg)), np.sin(np.radians(start_deg))])
+            d = _refine_by_sharpness(q, start)
+            assert d[0] > 0 and np.linalg.norm(d) == pytest.approx(1.0), (deg, start_deg)
+            err = np.degrees(np.arccos(min(1.0, abs(d @ true))))
+            assert err <= 0.1, (deg, start_deg, err)
+
+
+def test_a_given_heading_of_either_sign_and_any_length_gives_one_frame(rng):
+    """The given heading is only a direction: its length and sign do not change the frame,
+    whose +X is that direction turned to positive input x."""
+    pts = rng.random((500, 3)) * [2.0, 1.1, 1.5]
+    for along in (np.array([0.5, -np.sqrt(0.75), 0.0]), np.array([np.sqrt(0.75), 0.5, 0.2])):
+        want = along[:2] / np.linalg.norm(along[:2])
+        can, t = normalize(pts, heading=along)
+        x = t.long_axis_input()
+        np.testing.assert_allclose(x[:2] / np.linalg.norm(x[:2]), want * np.sign(want[0]), atol=1e-12)
+        for h in (-along, 3.7 * along, -0.2 * along):
+            np.testing.assert_allclose(normalize(pts, heading=h)[0], can, atol=1e-12)
+
+
+def test_zero_extent_is_refused_and_scale_alone_makes_the_longest_extent_one(rng):
+    with pytest.raises(ValueError, match="points have zero extent"):
+        normalize(np.ones((10, 3)))
+    pts = rng.random((300, 3)) * [4.0, 1.0, 2.0] + [10.0, 0.0, 0.0]
+    scaled, t = normalize(pts, NormalizeConfig(center=False, orient=False, recenter=False, axis_change=False))
+    np.testing.assert_allclose(scaled, pts / np.ptp(pts[:, 0]), atol=1e-12)  # no shift: only divided
+    assert t.scale == pytest.approx(np.ptp(pts[:, 0]))
+
+
+def test_a_y_up_input_without_the_axis_change_turns_about_y(rng):
+    """Y-up input, no axis change: the heading turn is about Y (the height is untouched)."""
+    box = rng.random((2000, 3)) * [4.4, 1.5, 1.8]  # length x, height y, width z
+    a = np.radians(25.0)
+    turn = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    pts = box @ turn.T
+    can, t = normalize(pts, NormalizeConfig(input_frame="y_up", axis_change=False, scale=False))
+    np.testing.assert_allclose(can[:, 1], pts[:, 1] - (pts[:, 1].max() + pts[:, 1].min()) / 2, atol=1e-9)
+    assert np.ptp(can[:, 0]) == pytest.approx(4.4, abs=0.02) and np.ptp(can[:, 2]) == pytest.approx(1.8, abs=0.02)

@@ -16,8 +16,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
+
 from ..cloud import PointCloud
-from ..errors import UnsupportedFormatError
+from ..errors import InputError, UnsupportedFormatError
 from ._common import atomic_write, check_readable, validate_cloud
 from ._las import crs_label, read_las, write_las
 from ._parquet import cloud_to_table, read_parquet, table_to_cloud, write_parquet
@@ -27,6 +29,8 @@ from ._ply import read_ply, write_ply
 
 __all__ = [
     "FORMATS",
+    "MAX_EXTENT_M",
+    "check_extent",
     "file_sha256",
     "atomic_write",
     "cloud_to_table",
@@ -128,3 +132,18 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+# the widest scan a run takes: a garage level is well under 1 km across; 10 km at 5 cm is a
+# 200 000-pixel-wide bird's-eye view — a scan wider is in the wrong unit or has a stray point
+MAX_EXTENT_M = 10_000.0
+
+
+def check_extent(cloud, path) -> None:
+    """Refuse a scan wider than :data:`MAX_EXTENT_M` (an InputError naming the file) before
+    any stage allocates a raster for it."""
+    span = np.ptp(cloud.xyz, axis=0) if len(cloud) else np.zeros(3)
+    if float(span.max()) > MAX_EXTENT_M:
+        raise InputError(
+            f"the points span {span[0]:.3g} × {span[1]:.3g} × {span[2]:.3g} m, wider than any "
+            f"garage ({MAX_EXTENT_M:,.0f} m at most): wrong units, or stray points far away?", path)
