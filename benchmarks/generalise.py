@@ -1,7 +1,7 @@
 """How the method does on worlds it was not tuned on: the second generator's frozen
 ``tune`` and ``report`` splits, and real car scans with known holes.
 
-    .venv/bin/python -m benchmarks.generalise [--quick]
+    .venv/bin/python -m benchmarks.generalise [--quick | --segmentation-only | --segmented]
 
 1. Segmentation (default classical backend, the run's default settings) per split and per
    scene family: instance precision / recall / mean IoU at IoU ≥ 0.5, over the points that
@@ -14,6 +14,9 @@
 4. Robustness as accuracy (paper Table 3's inputs): garage vehicles of one standard scene
    per split, downsampled to 50/25/10/5/1 % and completed (floor given), F@5 cm and CD-L1
    against the true surface; the paper's KL rows beside them with the protocol's noise floor.
+
+5. (``--segmented``) The vehicles as the pipeline completes them — segmented, not cut out
+   by their labels — with the vehicle's own outlier pass on and off.
 
 The report split is never used to choose a parameter. ``--quick``: one scene per family,
 fewer bays and vehicles, five real scans (a few minutes).
@@ -45,13 +48,66 @@ from ._util import markdown_table
 TAU = 0.05
 
 
-def segment_scene(g) -> dict:
+def segment_scene(g, keep: bool = False):
+    """Instance scores of the default segmentation of level ``g``; with ``keep`` also the
+    accepted instances, their scan rows and the ground plane."""
     cfg = SegmentConfig()
     cleaned, rec = preprocess(g.cloud)
     bev = rasterize(cleaned.xyz, rec.ground, resolution=cfg.resolution)
-    inst = lift_and_filter(cleaned.xyz, bev, get_segmenter(cfg).segment(bev), rec.ground, FilterConfig())
-    accepted = [cleaned.index[i.indices] for i in inst if i.accepted]
-    return instance_scores(accepted, g.label, domain=cleaned.index)
+    inst = [i for i in lift_and_filter(cleaned.xyz, bev, get_segmenter(cfg).segment(bev), rec.ground, FilterConfig())
+            if i.accepted]
+    rows = [cleaned.index[i.indices] for i in inst]
+    scores = instance_scores(rows, g.label, domain=cleaned.index)
+    return (scores, inst, rows, rec.ground) if keep else scores
+
+
+def complete_segmented(g, configs: dict) -> dict:
+    """The vehicles of level ``g`` as the pipeline completes them: preprocessed, segmented,
+    each accepted instance matched to a true vehicle (IoU ≥ 0.5) completed from its own
+    points (foreign points, missing parts and all) with the ground plane preprocessing
+    found; one seen at one end only kept as measured (as the pipeline does). Per config
+    name (a ``PriorConfig`` override), per vehicle: F@5 cm of the completed cloud against
+    the true surface, and the generated points' precision."""
+    from zvec_core.config import CompleteConfig, PriorConfig
+
+    scores, inst, rows, ground = segment_scene(g, keep=True)
+    family = {v["id"]: v["family"] for v in g.vehicles}
+    out = {name: [] for name in configs}
+    for pi, tid, _ in scores["matches"]:
+        pts, truth = g.cloud.xyz[rows[pi]], g.surfaces[tid]
+        for name, over in configs.items():
+            if inst[pi].stats.view == "end":
+                full, gen = pts, pts[:0]
+            else:
+                can, t = normalize(pts)
+                done = get_completer(CompleteConfig(prior=PriorConfig(**over))).complete(
+                    can, ground=t.ground_height(pts, ground.normal, ground.d))
+                full = t.inverse(done.points)
+                gen = full[done.generated]
+            out[name].append({"family": family[tid], "view": inst[pi].stats.view,
+                              "f": fscore(full, truth, TAU)["fscore"],
+                              "gen_precision": fscore(gen, truth, TAU)["precision"] if len(gen) else float("nan")})
+    return out
+
+
+def segmented_table(per_split: dict) -> str:
+    """Rows of :func:`complete_segmented` results: per split and config, medians and the
+    per-vehicle change against the first config."""
+    rows = []
+    for split, res in per_split.items():
+        names = list(res)
+        base = res[names[0]]
+        for name in names:
+            cs = res[name]
+            f = np.array([c["f"] for c in cs])
+            gp = np.array([c["gen_precision"] for c in cs])
+            bf = np.array([c["f"] for c in base])
+            bgp = np.array([c["gen_precision"] for c in base])
+            rows.append([split, name, len(cs), sum(c["view"] == "end" for c in cs),
+                         f"{np.median(f):.3f}", f"{np.nanmedian(gp):.3f}",
+                         f"{np.mean(f - bf):+.4f}", f"{np.nanmean(gp - bgp):+.4f}"])
+    return markdown_table(["split", "completer", "vehicles", "of them end views (kept as measured)", "F@5cm median",
+                           "generated P@5cm median", "F@5cm mean change", "generated P@5cm mean change"], rows)
 
 
 def complete_vehicles(g, limit: int | None, min_points: int = 300) -> list[dict]:
@@ -93,12 +149,27 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--per-family", type=int, default=None)
+    ap.add_argument("--segmented", action="store_true",
+                    help="only the completion of the segmented vehicles (one scene per family and "
+                    "split), the vehicle's own outlier pass on and off: ~15 min")
     ap.add_argument("--segmentation-only", action="store_true",
                     help="the segmentation rows only (completion is scored on true labels, so "
                     "a segmentation change leaves its rows as they were): ~2 min")
     args = ap.parse_args()
     per_family = args.per_family or (1 if args.quick else 2)
     bays = 5 if args.quick else 8
+    if args.segmented:
+        configs = {"prior, outlier pass off": {"clean": False}, "prior (default)": {}}
+        per_split = {}
+        for split in ("tune", "report"):
+            res = {name: [] for name in configs}
+            for scene in split_scenes(split, args.per_family or 1, bays=bays):
+                for name, cs in complete_segmented(make_level(scene.config), configs).items():
+                    res[name] += cs
+            per_split[split] = res
+        print("### Completion of the segmented vehicles against their true surfaces\n")
+        print(segmented_table(per_split))
+        return
     limit = 4 if args.quick else None
     seg = defaultdict(list)
     comp = defaultdict(list)

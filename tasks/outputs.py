@@ -23,7 +23,7 @@ from zvec_core.rundir import software, write_json
 from zvec_core.store import ArtifactStore, artifact_key
 from zvec_core.viewer import GENERATED, MEASURED, SCENE_POINTS, cloud_data, decimate, write_data
 
-from .stages import _stage_modules, code_version, restore
+from .stages import code_version, restore, stage_modules
 
 SCHEMA = "zvec.run/1"
 
@@ -49,7 +49,7 @@ def write_outputs(store_url: str, out: str, scan_key: str, pre_key: str, seg_key
     store = ArtifactStore(store_url)
     out_p = Path(out)
     out_p.mkdir(parents=True, exist_ok=True)
-    version = _OUTPUTS_VERSION + code_version(*_stage_modules("outputs"))
+    version = _OUTPUTS_VERSION + code_version(*stage_modules("outputs"))
     outputs_key = artifact_key("outputs", version, config, scan_key, pre_key, seg_key,
                                *[f"{v['id']}:{v.get('done_key')}:{v.get('error')}" for v in vehicles])
     reused = _reuse(out_p, outputs_key, vehicles, stage_seconds)

@@ -30,7 +30,7 @@ from zvec_core.store import ArtifactStore, array_bytes, artifact_key, json_bytes
 _VERSIONS: dict[str, str] = {}
 
 # the zvec_core modules each stage's task calls into; what they import (at module level or
-# inside a function, within zvec_core) is found by :func:`_stage_modules`
+# inside a function, within zvec_core) is found by :func:`stage_modules`
 _STAGE_ROOTS = {
     "preprocess": ("zvec_core.preprocess",),
     "segment": ("zvec_core.segment", "zvec_core.instances", "zvec_core.bev", "zvec_core.figures"),
@@ -79,7 +79,7 @@ def _zvec_imports(name: str) -> set[str]:
     return mods | {m.rsplit(".", i)[0] for m in mods for i in range(1, m.count(".") + 1)}
 
 
-def _stage_modules(stage: str) -> tuple:
+def stage_modules(stage: str) -> tuple:
     """The zvec_core modules whose code a stage's artifacts depend on: its roots and all
     they import, transitively (a module imported inside a function included), with the
     packages above them (their ``__init__`` runs too)."""
@@ -93,7 +93,7 @@ def _stage_modules(stage: str) -> tuple:
 
 
 def stage_key(stage: str, config: dict | None, *inputs: str) -> str:
-    mods = _stage_modules(stage)
+    mods = stage_modules(stage)
     return artifact_key(stage, code_version(*mods) if mods else "1", config, *inputs)
 
 

@@ -169,6 +169,9 @@ class Sam3SegmenterConfig(_Stage):
     mask_threshold: float = Field(0.5, ge=0, le=1, description="mask logit probability threshold")
     merge_iou: float = Field(0.5, gt=0, le=1, description="masks from different tiles with IoU ≥ this merge")
     min_area_px: int = Field(50, ge=0, description="drop masks smaller than this")
+    refine: bool = Field(
+        True, description="merge masks that are pieces of one vehicle and give strays to their neighbour, "
+        "with the classical backend's code and its [segment.classical] settings")
 
     @model_validator(mode="after")
     def _overlap(self):
@@ -257,6 +260,13 @@ class PriorConfig(_Stage):
         description="generated points are never sparser than a surface of this many (so that the 16 384-point "
         "evaluation sample of a sparse input's completion is as even as a dense one's)",
     )
+    clean: bool = Field(
+        True, description="leave returns off the surface (ghosts behind glass, mixed edge returns) out of the fit; "
+        "every measured point stays in the output"
+    )
+    clean_k: int = Field(16, ge=3, description="neighbours whose plane a point is measured against")
+    clean_off_plane: float = Field(2.0, gt=0, description="in observed spacings: a point farther off its neighbours' plane is left out of the fit")
+    clean_isolation: float = Field(3.0, gt=1, description="a point whose mean distance to its neighbours is this many times theirs to their own is left out of the fit")
     conform: bool = Field(True, description="move body samples along their normal onto the surface the nearby observation shows")
     conform_sigma: float = Field(5.0, gt=0, description="reach of an observed point's pull (Gaussian σ), in point spacings (the larger of observed and generated)")
     conform_max_sigma: float = Field(0.05, gt=0, description="canonical units; the most that reach may be")

@@ -387,7 +387,7 @@ def test_stage_code_versions_cover_every_module_they_run():
     import zvec_core.segment
 
     def files(stage):
-        return {Path(m.__file__).resolve() for m in stages._stage_modules(stage)}
+        return {Path(m.__file__).resolve() for m in stages.stage_modules(stage)}
 
     for stage, package in (("complete", zvec_core.complete), ("segment", zvec_core.segment)):
         assert Path(package.__file__).resolve() in files(stage), f"{stage}: {package.__name__}/__init__"

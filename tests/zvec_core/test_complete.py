@@ -175,14 +175,78 @@ def test_conform_brings_generated_points_nearer_the_true_surface():
 
 
 @pytest.fixture(scope="module")
-def garage_vehicles():
-    """Partials of the second generator's garage vehicles with their true surfaces."""
+def garage_scene():
     from zvec_core.synth._level import make_level
     from zvec_core.synth.splits import split_scenes
 
-    g = make_level(split_scenes("tune", 1, bays=5)[0].config)
+    return make_level(split_scenes("tune", 1, bays=5)[0].config)
+
+
+@pytest.fixture(scope="module")
+def garage_vehicles(garage_scene):
+    """Partials of the second generator's garage vehicles with their true surfaces."""
+    g = garage_scene
     return [(g.cloud.xyz[g.label == v["id"]], g.surfaces[v["id"]]) for v in g.vehicles
             if v["n_points"] >= 300]
+
+
+def test_off_surface_flags_returns_off_a_plane_and_keeps_the_plane(rng):
+    """A noisy plane (σ 3 mm, 1 cm spacing) with returns 5–16 cm off it, as ghosts behind
+    glass lie, and a few far from everything: the off ones flagged, the plane kept."""
+    from zvec_core.complete._clean import off_surface
+
+    g = np.mgrid[0:2:0.01, 0:1:0.01].reshape(2, -1).T
+    plane = np.c_[g, rng.normal(0, 0.003, len(g))]
+    near = np.c_[rng.uniform(0, 2, (300, 2)) * [1, 0.5], rng.uniform(0.05, 0.16, 300) * rng.choice([-1, 1], 300)]
+    far = np.c_[rng.uniform(0, 2, (20, 2)), rng.uniform(0.5, 1.0, 20)]
+    pts = np.r_[plane, near, far]
+    flag = off_surface(pts, observed_spacing(pts))
+    assert flag[len(plane):len(plane) + 300].mean() >= 0.9
+    assert flag[len(plane) + 300:].all()
+    assert flag[:len(plane)].mean() <= 0.01
+    # in any unit: the same points in kilometres give the same flags
+    np.testing.assert_array_equal(off_surface(pts / 1000, observed_spacing(pts / 1000)), flag)
+    assert not off_surface(pts[:10], 0.01).any()  # too few to tell
+
+
+def test_ghost_returns_are_left_out_of_the_fit_and_kept_in_the_output(garage_scene):
+    """The garage's ghost returns (behind glass, labelled outliers) over each vehicle's
+    footprint, added to its points as segmentation hands them on: most are flagged, few of
+    the vehicle's own points; the output keeps every measured point; and the generated
+    points lie nearer the true surface than when the ghosts pull the fit."""
+    from zvec_core.complete._clean import off_surface
+    from zvec_core.synth._level import LEVEL_CLASSES
+
+    g = garage_scene
+    ghosts = g.cloud.xyz[g.cls == LEVEL_CLASSES["ghost"]]
+    clean_cfg, raw_cfg = (CompleteConfig(prior=PriorConfig(clean=c)) for c in (True, False))
+    caught, lost, better = [], [], []
+    for v in g.vehicles:
+        own = g.cloud.xyz[g.label == v["id"]]
+        truth = g.surfaces[v["id"]]
+        lo, hi = truth[:, :2].min(axis=0), truth[:, :2].max(axis=0)
+        mine = ghosts[np.all((ghosts[:, :2] >= lo) & (ghosts[:, :2] <= hi), axis=1)]
+        if len(own) < 2000 or len(mine) < 30:
+            continue
+        pts = np.r_[own, mine]
+        can, t = normalize(pts)
+        flag = off_surface(can, observed_spacing(can))
+        caught.append(flag[len(own):].mean())
+        lost.append(flag[:len(own)].mean())
+        ground = t.ground_height(pts, np.array([0.0, 0.0, 1.0]), 0.0)
+        errors = []
+        for cfg in (clean_cfg, raw_cfg):
+            done = get_completer(cfg).complete(can, ground=ground)
+            np.testing.assert_array_equal(done.points[:len(can)], can)
+            err, _ = cKDTree(truth).query(t.inverse(done.points[done.generated]))
+            errors.append(np.mean(err <= 0.05))
+        assert "outliers_ignored" not in done.info  # the raw config flags nothing
+        better.append(errors[0] - errors[1])
+    print(f"\n{len(caught)} vehicles: ghosts flagged {np.mean(caught):.2f}, own points {np.mean(lost):.3f}, "
+          f"generated P@5cm {np.mean(better):+.3f} with the ghosts left out")
+    assert len(caught) >= 4
+    assert np.mean(caught) >= 0.6 and np.mean(lost) <= 0.01
+    assert np.mean(better) > 0
 
 
 def test_confidence_ranks_generated_points_by_their_true_error(garage_vehicles):
@@ -278,3 +342,22 @@ def test_vehicle_figure_shades_by_confidence_and_shows_the_nearest_point():
     assert (np.abs(plain.astype(int) - [250, 222, 190]).max(axis=2) <= 20).sum() == 0
 
 
+
+
+def test_the_body_spans_every_measured_point_and_reads_the_ends_from_them(side_view):
+    """Fitted to a subset (the points the outlier pass kept), the body still spans what was
+    measured, and the ends seen are those of all the measured points."""
+    from zvec_core.complete._body import fit_body
+
+    _, canonical, _ = side_view
+    x = canonical[:, 0]
+    subset = canonical[x < x.max() - 0.2]  # the last fifth of the length left out of the fit
+    z0 = float(np.median(canonical[:, 2]))
+    g = float(canonical[:, 1].min())
+    whole, info_whole = fit_body(canonical, z0, False, ground=g)
+    body, info = fit_body(subset, z0, False, ground=g, evidence=canonical)
+    # (an end the fit may move, by at most 0.05)
+    assert body.x_f >= x.max() - 0.05 and body.x_r <= x.min() + 0.05
+    assert info["ends_seen"] == info_whole["ends_seen"]
+    short, _ = fit_body(subset, z0, False, ground=g)
+    assert short.x_f < x.max() - 0.1  # without the evidence it would stop short

@@ -233,3 +233,131 @@ def test_a_ghost_off_a_corner_neither_tilts_nor_widens_the_footprint(angle):
     assert length == pytest.approx(2.0, abs=0.03) and width == pytest.approx(1.8, abs=0.03)
     assert centre == pytest.approx((3.0, 5.0), abs=0.02)
     assert min(abs(yaw - angle % 180), 180 - abs(yaw - angle % 180)) < 0.5
+
+
+def _bins(counts):
+    """A 1-D profile whose 5 cm histogram from its 0.5th percentile is exactly ``counts``:
+    the first slice's points at 0 (which that percentile then is), the others' at their
+    slice's centre."""
+    return np.concatenate([np.full(c, 0.0 if i == 0 else 0.05 * i + 0.025) for i, c in enumerate(counts)])
+
+
+def test_gap_beside_reads_the_profile_slice_by_slice():
+    """Exact profiles: a car's side 1.5 m across, a valley, the neighbour's side."""
+    from zvec_core.instances import _gap_beside
+
+    body = [100] * 30
+    # the cut is at the first of two equally low slices, and the slice it lies in goes to
+    # the far side; the ratio is the valley's count over the lower of the nearby peaks
+    u = _bins(body + [10, 10] + [100] * 4)
+    ratio, left = _gap_beside(u, CFG)
+    assert ratio == 0.1 and left.sum() == 3000 and not left[3000:].any()
+    # the peak beyond the valley is the highest slice of the next twelve: a taller one
+    # thirteen slices on does not count, nor does the slice before the valley
+    ratio, _ = _gap_beside(_bins(body + [15, 60] + [50] * 11 + [200]), CFG)
+    assert ratio == 0.25
+    # the last slice counts too
+    ratio, _ = _gap_beside(_bins(body + [20, 60, 50, 50, 80]), CFG)
+    assert ratio == 0.25
+    # a valley at 40 % of the lower peak still cuts; the sliver may be the near side, with
+    # the highest slice of its own at the very start
+    ratio, left = _gap_beside(_bins([80, 40, 40, 40, 30] + body), CFG)
+    assert ratio == 30 / 80 and left.sum() == 200
+    ratio, left = _gap_beside(_bins(body + [40] + [100] * 4), CFG)
+    assert ratio == 0.4 and left.sum() == 3000
+    # the valley may start at the third slice
+    ratio, left = _gap_beside(_bins([100, 100, 10] + body), CFG)
+    assert ratio == 0.1 and left.sum() == 200
+    # a sparse profile: one point a slice, an empty valley
+    ratio, left = _gap_beside(_bins([1] * 30 + [0, 0] + [1] * 4), CFG)
+    assert ratio == 0.0 and left.sum() == 30
+
+
+def test_gap_beside_takes_valleys_up_to_twelve_slices_wide():
+    from zvec_core.instances import _gap_beside
+
+    body = [100] * 30
+    ratio, left = _gap_beside(_bins(body + [10] * 12 + body), CFG)  # 0.6 m: a gap
+    assert ratio == 0.1 and left.sum() == 3000
+    assert _gap_beside(_bins(body + [10] * 13 + body), CFG) is None  # wider: inside a vehicle
+    # a wide valley with a deeper slice in its middle is still one wide valley
+    assert _gap_beside(_bins(body + [20] * 7 + [5] + [20] * 6 + body), CFG) is None
+    # a wide valley first does not hide a narrow one after it
+    u = _bins(body + [10] * 14 + body + [10, 10] + [100] * 4)
+    ratio, left = _gap_beside(u, CFG)
+    assert ratio == 0.1 and left.sum() == 3000 + 140 + 3000
+
+
+def _cars_side_by_side(rng, gaps, n=2000, width=1.8, length=4.5, fill=None):
+    """(BEV points, car of each point, −1 in a gap) of cars side by side across y, ``gaps``
+    (m) between them; ``fill``: the points in each gap (a few mirror returns)."""
+    parts, car, y0 = [], [], 0.0
+    for i in range(len(gaps) + 1):
+        parts.append(rng.random((n, 2)) * [length, width] + [0, y0])
+        car.append(np.full(n, i))
+        if i < len(gaps):
+            k = (fill or [0] * len(gaps))[i]
+            parts.append(np.c_[rng.uniform(0, length, k), rng.uniform(y0 + width, y0 + width + gaps[i], k)])
+            car.append(np.full(k, -1))
+            y0 += width + gaps[i]
+    return np.concatenate(parts), np.concatenate(car)
+
+
+def _cars_of(parts, car):
+    return sorted(tuple(int(c) for c in np.unique(car[p]) if c >= 0) for p in parts)
+
+
+def test_split_wide_goes_two_levels_deep_on_either_side():
+    """Four cars side by side (0.3 m apart): two levels of cuts, wherever the first fell."""
+    from zvec_core.instances import _split_wide
+
+    rng = np.random.default_rng(8)
+    # the first gap empty, the others with a few returns: the first cut takes one car off,
+    # the rest is cut once more and its last two cars stay together
+    xy, car = _cars_side_by_side(rng, [0.3, 0.3, 0.3], fill=[0, 40, 40])
+    assert _cars_of(_split_wide(xy, np.arange(len(xy)), CFG), car) == [(0,), (1,), (2, 3)]
+    # the last gap empty: the first cut takes the last car off, the other three are cut again
+    xy, car = _cars_side_by_side(rng, [0.3, 0.3, 0.3], fill=[40, 40, 0])
+    parts = _split_wide(xy, np.arange(len(xy)), CFG)
+    assert len(parts) == 3 and (3,) in _cars_of(parts, car)
+    assert _cars_of(_split_wide(xy, np.arange(len(xy)), CFG, depth=1), car) == [(0, 1, 2), (3,)]
+    assert len(_split_wide(xy, np.arange(len(xy)), CFG, depth=0)) == 1
+
+
+def test_split_wide_needs_twice_the_minimum_points():
+    from zvec_core.instances import _split_wide
+
+    rng = np.random.default_rng(9)
+    xy, _ = _cars_side_by_side(rng, [0.3], n=300)  # 600 = 2 × n_min: cut
+    assert len(_split_wide(xy, np.arange(len(xy)), CFG)) == 2
+    assert len(_split_wide(xy[:599], np.arange(599), CFG)) == 1
+
+
+@pytest.mark.parametrize("angle", [0.0, 30.0, 120.0])
+def test_split_wide_cuts_where_the_gap_is_at_any_heading(angle):
+    """Two cars side by side 0.3 m apart, and two end to end 0.5 m apart (longer than
+    l_max, not wider than w_max: the cut along the length), turned to any heading: each
+    piece is one car."""
+    from zvec_core.instances import _split_wide
+
+    rng = np.random.default_rng(10)
+    a = np.radians(angle)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    side, _ = _cars_side_by_side(rng, [0.3])
+    car_a = rng.random((3000, 2)) * [4.5, 1.8]
+    ends = np.r_[car_a, car_a[:2500] + [5.0, 0.0]]
+    for xy, first in ((side, 2000), (ends, 3000)):
+        which = np.arange(len(xy)) < first
+        moved = xy @ rot.T + [120.0, -40.0]
+        parts = _split_wide(moved, np.arange(len(xy)), CFG)
+        assert len(parts) == 2
+        assert sorted(tuple(np.unique(which[p])) for p in parts) == [(False,), (True,)]
+
+
+def test_split_wide_leaves_a_wide_blob_without_a_gap_whole():
+    """Wider than w_max but no gap across it anywhere (a bus-wide heap, a trailer): one piece."""
+    from zvec_core.instances import _split_wide
+
+    blob = np.random.default_rng(11).random((5000, 2)) * [4.5, 3.0]
+    parts = _split_wide(blob, np.arange(len(blob)), CFG)
+    assert len(parts) == 1 and len(parts[0]) == 5000

@@ -239,6 +239,26 @@ def test_sam3_tiles_put_each_mask_back_where_its_tile_was(segmented):
         rgb[rs, cs] = (255, 0, 0)
     painted = dataclasses.replace(bev, rgb=rgb)
 
+    processor, model = _red_mask_standins()
+
+    # overlap longer than the marks (as the default 160 px is longer than a car at 5 cm): one
+    # tile sees each mark whole, and the pieces its neighbours saw merge into it
+    cfg = Sam3SegmenterConfig(tile=128, overlap=96, batch_size=8, min_area_px=1, device="cpu",
+                              dtype="float32")
+    masks = Sam3Segmenter(cfg, model=model, processor=processor).segment(painted)
+    assert len(masks) == 2  # the mark across a seam came back as one mask
+    found = sorted((np.argwhere(m.mask).min(0).tolist(), np.argwhere(m.mask).max(0).tolist()) for m in masks)
+    expected = sorted(([rs.start, cs.start], [rs.stop - 1, cs.stop - 1]) for rs, cs in marks)
+    assert found == expected
+
+
+def _red_mask_standins():
+    """A SAM 3 stand-in (processor, model) answering each tile with one mask per pure-red
+    object in it, as a model would."""
+    import types
+
+    import torch
+
     class Processor:
         def __call__(self, images, text, return_tensors):
             return {"pixel_values": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float()}
@@ -265,12 +285,32 @@ def test_sam3_tiles_put_each_mask_back_where_its_tile_was(segmented):
         def eval(self):
             return self
 
-    # overlap longer than the marks (as the default 160 px is longer than a car at 5 cm): one
-    # tile sees each mark whole, and the pieces its neighbours saw merge into it
-    cfg = Sam3SegmenterConfig(tile=128, overlap=96, batch_size=8, min_area_px=1, device="cpu",
-                              dtype="float32")
-    masks = Sam3Segmenter(cfg, model=Model(), processor=Processor()).segment(painted)
-    assert len(masks) == 2  # the mark across a seam came back as one mask
-    found = sorted((np.argwhere(m.mask).min(0).tolist(), np.argwhere(m.mask).max(0).tolist()) for m in masks)
-    expected = sorted(([rs.start, cs.start], [rs.stop - 1, cs.stop - 1]) for rs, cs in marks)
-    assert found == expected
+    return Processor(), Model()
+
+
+def test_sam3_masks_of_one_vehicle_are_merged_by_the_classical_refinement(segmented):
+    """A vehicle the model answers as two masks (its front and rear halves, 10 cm apart: a
+    roofless waist, a seam) comes back as one instance with the refinement every backend
+    shares; two vehicles 1 m apart across stay two; without it, three masks."""
+    import dataclasses
+
+    from zvec_core.config import ClassicalSegmenterConfig, Sam3SegmenterConfig
+    from zvec_core.segment._sam3 import Sam3Segmenter
+
+    _, _, _, bev = segmented
+    rgb = bev.rgb.copy()
+    rgb[20:56, 20:63] = (255, 0, 0)  # 4.5 m × 1.8 m at 5 cm, cut 2 px wide at its waist
+    rgb[20:56, 65:110] = (255, 0, 0)
+    rgb[76:112, 20:110] = (255, 0, 0)  # another, 1 m beside it
+    empty = np.full(bev.shape, np.nan)
+    painted = dataclasses.replace(bev, rgb=rgb, height=empty, body_count=None)
+    processor, model = _red_mask_standins()
+    cfg = Sam3SegmenterConfig(tile=256, overlap=64, min_area_px=1, device="cpu", dtype="float32")
+    raw = Sam3Segmenter(cfg, model=model, processor=processor).segment(painted)
+    assert len(raw) == 3
+    refined = Sam3Segmenter(cfg, model=model, processor=processor,
+                            refine=ClassicalSegmenterConfig()).segment(painted)
+    assert len(refined) == 2
+    areas = sorted(int(m.mask.sum()) for m in refined)
+    assert areas == [36 * 88, 36 * 90]
+    assert all(m.score == pytest.approx(0.9) and m.source == "sam3" for m in refined)

@@ -402,8 +402,14 @@ def end_seen(points: np.ndarray, ground: float, height: float, end: int, depth: 
 
 
 def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | None = None,
-             z0_weight: float = 5.0, seed: int = 0, max_evaluations: int = 60, max_points: int = 600) -> tuple[Body, dict]:
+             z0_weight: float = 5.0, seed: int = 0, max_evaluations: int = 60, max_points: int = 600,
+             evidence: np.ndarray | None = None) -> tuple[Body, dict]:
     """Fit a :class:`Body` to canonical points (N, 3) with symmetry plane estimate z0.
+
+    ``evidence``: every measured point, when ``points`` are those the surface is fitted to
+    (returns off the surface left out): the ends seen and the wheels are read from it — a
+    tyre seen through the gap beside the vehicle is a handful of isolated returns, just
+    what an outlier pass flags; and the body spans at least every measured point.
 
     ``symmetric``: z0 comes from mirror evidence (held near it with ``z0_weight``);
     otherwise it is a guess from a width prior and the fit may move it. ``ground``: the
@@ -417,7 +423,8 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     # lay 0.08 of the height up in the aisle views, 0.13 in the front views
     k = min(max(3, len(points) // 20000), len(points) - 1)
     lowest = float(np.partition(points[:, 1], k)[k])
-    x_lo, x_hi = float(points[:, 0].min()), float(points[:, 0].max())
+    ev = points if evidence is None else evidence
+    x_lo, x_hi = float(ev[:, 0].min()), float(ev[:, 0].max())  # the extent measured
     above = points[:, 1] > lowest + 0.35 * (roof - lowest)
     dz = np.abs(points[above, 2] - z0) if above.any() else np.abs(points[:, 2] - z0)
     half = float(np.percentile(dz, 99))
@@ -433,7 +440,7 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     if not symmetric:  # one side seen: the width is a prior from length and height
         half = max(half, 0.25 * ((x_hi - x_lo) / LENGTH_PER_WIDTH + height / HEIGHT_PER_WIDTH))
     # unseen ends: extend to the length the far wheel gives, else a typical one for the width
-    seen = {e: end_seen(points, ground, height, e) for e in (-1, 1)}
+    seen = {e: end_seen(ev, ground, height, e) for e in (-1, 1)}
     truncated = None
     zs = points[above, 2] if above.any() else points[:, 2]
     seen_width = float(np.ptp(np.percentile(zs, [0.5, 99.5])))  # about a lower bound of the width
@@ -441,12 +448,12 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
         # both ends look seen, but no car is this short for its (measured) width: the view
         # was cut off at one end (a neighbour, a pillar) and the section there, standing
         # full height to the last slice, passed for an end face
-        truncated = cut_end(points, ground, height)
+        truncated = cut_end(ev, ground, height)
         seen[truncated] = False
     length = max(x_hi - x_lo, 2 * half * LENGTH_PER_WIDTH)
     length_from = "width"  # of an end never seen
     if seen[-1] != seen[1]:  # one end seen: the far wheel, when it shows, gives the length
-        by_wheel = far_wheel_length(points, ground, height, x_hi if seen[1] else x_lo, -1 if seen[1] else 1,
+        by_wheel = far_wheel_length(ev, ground, height, x_hi if seen[1] else x_lo, -1 if seen[1] else 1,
                                     z0=z0, half=half)
         if by_wheel is not None:
             length, length_from = max(x_hi - x_lo, by_wheel), "far wheel"
@@ -531,7 +538,7 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
     # costs more than none), and is closed when the far wheel placed it (aisle views of
     # the completion benchmark: CD-L1 0.041 → 0.037 m)
     placed = length_from == "far wheel"
-    fitted = replace(fitted, wheel_x=_wheel_positions(points, fitted),
+    fitted = replace(fitted, wheel_x=_wheel_positions(ev, fitted),
                      caps=(seen[-1] or placed, seen[1] or placed))
     d = fitted.distance(p)
     return fitted, {"body_residual_median": float(np.median(d)), "ends_seen": [seen[-1], seen[1]],

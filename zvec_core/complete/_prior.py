@@ -48,6 +48,7 @@ from ..config import PriorConfig
 from ..geometry import pca_normals
 from . import RULE_BODY, RULE_MIRROR, Completion
 from ._body import fit_body, thin, thin_index
+from ._clean import off_surface
 
 # outer surface of a unit-length car in the canonical frame (sides, roof/hood, ends), ≈
 _SURFACE_AREA = 1.6
@@ -224,6 +225,18 @@ class PriorCompleter:
             return Completion(p.copy(), np.zeros(len(p), bool), {"skipped": "fewer than 20 points"})
         tree = cKDTree(p)
         observed = observed_spacing(p, cfg.density_k, tree)
+        # returns off the surface (ghosts behind glass) take no part in the symmetry plane,
+        # the body fit and the mirror image (:mod:`._clean`); every measured point is still
+        # in the output, and all of them count as observed where generated points may go and
+        # which surface the body conforms to (flagged edges carry the shape there: on the tune
+        # split's segmented vehicles, anchoring on the clean points only read F@5 cm −0.010)
+        fit = p
+        if cfg.clean:
+            off = off_surface(p, observed, k=cfg.clean_k, off_plane=cfg.clean_off_plane,
+                              isolation=cfg.clean_isolation, tree=tree)
+            if len(p) - off.sum() >= 20:
+                fit = p[~off]
+            info["outliers_ignored"] = int(len(p) - len(fit))
         # generated points follow the observed spacing, but never sparser than a surface of
         # ``target_points``, nor denser than one of ``max_points``. A sparse observation
         # covers only what lies within one generated spacing of its points: the body fills
@@ -231,33 +244,34 @@ class PriorCompleter:
         spacing = min(observed, math.sqrt(_SURFACE_AREA / cfg.target_points))
         spacing = max(spacing, math.sqrt(_SURFACE_AREA / cfg.max_points))
         cover = spacing if observed > 1.5 * spacing else max(cfg.coverage_radius, 1.5 * spacing)
-        z0, residual = symmetry_plane(p)
+        z0, residual = symmetry_plane(fit)
         # the residual of a sparse observation is at least about half its spacing
         symmetric = residual <= cfg.symmetry_max_residual + 0.5 * observed
         # a clean mirror image (residual ≤ 0.5 % of the length) pins the plane; a rougher
         # one only guides the body, whose two sides then place it
         z0_weight = 5.0 * min(1.0, (0.005 / max(residual, 1e-9)) ** 2)
         if not symmetric:
-            by_ends = end_face_plane(p) if cfg.end_faces else None
+            by_ends = end_face_plane(fit) if cfg.end_faces else None
             if by_ends is not None:
                 # held like a clean mirror image (the side views score the same with
                 # weights from 0.3 to 20)
                 z0, symmetric, z0_weight = by_ends, True, 5.0
                 info["symmetry"] = "end faces"
             else:
-                z0 = _width_prior_plane(p)
+                z0 = _width_prior_plane(fit)
                 info["symmetry"] = "fallback: width prior from the seen side"
         body = None
         if cfg.body:
-            body, fit = fit_body(p, z0, symmetric, ground=ground, seed=cfg.seed,
-                                 max_evaluations=cfg.fit_iterations, z0_weight=z0_weight)
-            info.update(fit)
+            body, fit_info = fit_body(fit, z0, symmetric, ground=ground, seed=cfg.seed,
+                                      max_evaluations=cfg.fit_iterations, z0_weight=z0_weight,
+                                      evidence=p)
+            info.update(fit_info)
             z0 = body.z0
         info.update(z0=z0, symmetry_residual=residual, spacing=spacing, observed_spacing=observed)
         generated, rules = [], []
         mirrored = np.zeros((0, 3))
         if cfg.symmetry:
-            m = thin(p, spacing)  # one mirrored point per generated-spacing voxel
+            m = thin(fit, spacing)  # one mirrored point per generated-spacing voxel
             m[:, 2] = 2 * z0 - m[:, 2]
             d, _ = tree.query(m, k=1, distance_upper_bound=cover)
             mirrored = m[~np.isfinite(d)]

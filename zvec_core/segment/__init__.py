@@ -51,6 +51,7 @@ def get_segmenter(config: SegmentConfig | None = None, **kwargs) -> Segmenter:
     if config.backend == "sam3":
         from ._sam3 import Sam3Segmenter
 
+        kwargs.setdefault("refine", config.classical if config.sam3.refine else None)
         return Sam3Segmenter(config.sam3, **kwargs)
     raise ValueError(f"unknown segmenter backend {config.backend!r}")
 

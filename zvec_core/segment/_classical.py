@@ -87,12 +87,28 @@ class ClassicalSegmenter:
             for k, p in enumerate(pos):
                 markers[p] = len(peaks) + 1 + k
         pieces = watershed(-dist, markers, mask=fg).astype(np.int32)
-        labels = _merge(pieces, res, cfg)
-        if cfg.reassign_strays:
-            body = bev.body_count > 0 if bev.body_count is not None else elevated
-            labels = _reassign_strays(labels, body & ~pillars)
-        labels[pillars] = 0  # closing and hull filling must not give a pillar back to a car
-        return labels
+        return refine_labels(pieces, bev, cfg, pillars=pillars, elevated=elevated)
+
+
+def refine_labels(pieces: np.ndarray, bev: BEVImage, cfg: ClassicalSegmenterConfig, *,
+                  pillars: np.ndarray | None = None, elevated: np.ndarray | None = None) -> np.ndarray:
+    """What every backend does to its instance labels (H, W; 0 = none): pieces of one vehicle
+    merged (:func:`_merge`: the watershed's cuts, a SAM 3 mask split at a tile seam or at a
+    roofless waist), strays given to the neighbour their own returns join
+    (:func:`_reassign_strays`), pillars taken out (closing and hull filling, or a mask, must
+    not give a pillar to a car). ``pillars`` and ``elevated`` when the caller has them."""
+    res = bev.resolution
+    if pillars is None:
+        pillars = _pillars(bev, res, cfg)
+    labels = _merge(pieces, res, cfg)
+    if cfg.reassign_strays:
+        if bev.body_count is not None:
+            body = bev.body_count > 0
+        else:
+            body = elevated if elevated is not None else np.nan_to_num(bev.height, nan=-np.inf) >= cfg.min_height
+        labels = _reassign_strays(labels, body & ~pillars)
+    labels[pillars] = 0
+    return labels
 
 
 def _reassign_strays(labels: np.ndarray, body: np.ndarray) -> np.ndarray:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..bev import BEVImage
-from ..config import Sam3SegmenterConfig
+from ..config import ClassicalSegmenterConfig, Sam3SegmenterConfig
 from ..errors import ModelUnavailableError
 from . import InstanceMask
 
@@ -113,12 +113,17 @@ def _merge_pass(masks: list[_TileMask], iou: float, containment: float) -> list[
 
 class Sam3Segmenter:
     """SAM 3 over BEV tiles. ``model``/``processor`` may be passed in (tests build tiny
-    random ones from configs); otherwise they load lazily from ``config.model``."""
+    random ones from configs); otherwise they load lazily from ``config.model``. ``refine``:
+    the classical backend's settings, whose merge of split pieces and reassignment of strays
+    the masks then go through (shared code: tile seams and split masks handled alike);
+    ``None`` keeps the masks as the model gave them."""
 
     name = "sam3"
 
-    def __init__(self, config: Sam3SegmenterConfig | None = None, *, model=None, processor=None):
+    def __init__(self, config: Sam3SegmenterConfig | None = None, *, model=None, processor=None,
+                 refine: ClassicalSegmenterConfig | None = None):
         self.config = config or Sam3SegmenterConfig()
+        self.refine = refine
         self._model, self._processor = model, processor
         self._device = None
 
@@ -211,9 +216,30 @@ class Sam3Segmenter:
                     if t is not None:
                         found.append(t)
         merged = merge_masks(found, cfg.merge_iou)
-        out = []
+        fulls = []
         for t in merged:
             full = np.zeros((h, w), bool)
             full[t.r0 : t.r0 + t.mask.shape[0], t.c0 : t.c0 + t.mask.shape[1]] = t.mask
-            out.append(InstanceMask(full, t.score, self.name))
+            fulls.append((full, t.score))
+        if self.refine is not None and fulls:
+            return self._refined(fulls, bev)
+        return [InstanceMask(full, score, self.name) for full, score in fulls]
+
+    def _refined(self, masks: list[tuple[np.ndarray, float]], bev: BEVImage) -> list[InstanceMask]:
+        """The masks through the classical backend's own refinement
+        (:func:`~._classical.refine_labels`: pieces of one vehicle merged, strays given to
+        their neighbour, pillars out): one label image, where masks overlap the higher score
+        wins; a merged instance scores as the best of its masks."""
+        from ._classical import refine_labels
+
+        order = sorted(range(len(masks)), key=lambda i: masks[i][1])
+        labels = np.zeros(bev.shape, np.int32)
+        for i in order:  # the best painted last
+            labels[masks[i][0]] = i + 1
+        scores = np.array([0.0] + [score for _, score in masks])
+        refined = refine_labels(labels.copy(), bev, self.refine)
+        out = []
+        for lab in np.unique(refined[refined > 0]):
+            mask = refined == lab
+            out.append(InstanceMask(mask, float(scores[np.unique(labels[mask])].max()), self.name))
         return out
