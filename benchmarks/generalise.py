@@ -72,18 +72,15 @@ def complete_segmented(g, configs: dict) -> dict:
 
     scores, inst, rows, ground = segment_scene(g, keep=True)
     family = {v["id"]: v["family"] for v in g.vehicles}
+    completers = {name: get_completer(CompleteConfig(prior=PriorConfig(**over))) for name, over in configs.items()}
     out = {name: [] for name in configs}
     for pi, tid, _ in scores["matches"]:
         pts, truth = g.cloud.xyz[rows[pi]], g.surfaces[tid]
-        for name, over in configs.items():
+        for name, completer in completers.items():
             if inst[pi].stats.view == "end":
                 full, gen = pts, pts[:0]
             else:
-                can, t = normalize(pts)
-                done = get_completer(CompleteConfig(prior=PriorConfig(**over))).complete(
-                    can, ground=t.ground_height(pts, ground.normal, ground.d))
-                full = t.inverse(done.points)
-                gen = full[done.generated]
+                full, gen = _completed(completer, pts, ground.normal, ground.d)
             out[name].append({"family": family[tid], "view": inst[pi].stats.view,
                               "f": fscore(full, truth, TAU)["fscore"],
                               "gen_precision": fscore(gen, truth, TAU)["precision"] if len(gen) else float("nan")})
@@ -110,16 +107,23 @@ def segmented_table(per_split: dict) -> str:
                            "generated P@5cm median", "F@5cm mean change", "generated P@5cm mean change"], rows)
 
 
+def _completed(completer, pts: np.ndarray, normal, d: float) -> tuple[np.ndarray, np.ndarray]:
+    """(completed points, the generated ones) of one vehicle in the scan's frame, completed
+    in its canonical frame with the ground plane ``normal · p = d`` given, as the pipeline
+    does."""
+    can, t = normalize(pts)
+    done = completer.complete(can, ground=t.ground_height(pts, normal, d))
+    full = t.inverse(done.points)
+    return full, full[done.generated]
+
+
 def complete_vehicles(g, limit: int | None, min_points: int = 300) -> list[dict]:
     prior, out = get_completer(), []
     vehicles = [v for v in g.vehicles if v["n_points"] >= min_points][:limit]
     for v in vehicles:
         pts = g.cloud.xyz[g.label == v["id"]]
         truth = g.surfaces[v["id"]]
-        can, t = normalize(pts)
-        done = prior.complete(can, ground=t.ground_height(pts, np.array([0.0, 0.0, 1.0]), 0.0))
-        full = t.inverse(done.points)
-        gen = full[done.generated]
+        full, gen = _completed(prior, pts, np.array([0.0, 0.0, 1.0]), 0.0)  # the level's floor z = 0
         base = chamfer_l1_genpc(pts, truth)
         out.append({"family": v["family"], "ratio": chamfer_l1_genpc(full, truth) / base,
                     "f": fscore(full, truth, TAU)["fscore"],
