@@ -58,13 +58,14 @@ def cut(points: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
     raise ValueError(kind)
 
 
-def complete_y_up(points: np.ndarray, backend: str) -> tuple[np.ndarray, np.ndarray]:
-    """(completed points, generated mask) in the scan's own frame."""
+def complete_y_up(points: np.ndarray, backend: str, config=None) -> tuple[np.ndarray, np.ndarray]:
+    """(completed points, generated mask) in the scan's own frame; ``config``: the
+    ``CompleteConfig`` to use (default: the backend's defaults)."""
     from zvec_core.complete import get_completer
     from zvec_core.config import CompleteConfig, NormalizeConfig
     from zvec_core.normalize import normalize
 
-    impl = get_completer(CompleteConfig(backend=backend))
+    impl = get_completer(config or CompleteConfig(backend=backend))
     can, t = normalize(points, NormalizeConfig(input_frame="y_up"))
     done = impl.complete(can)
     return t.inverse(done.points), done.generated
@@ -88,8 +89,10 @@ def score(full: np.ndarray, removed: np.ndarray, completed: np.ndarray, generate
     return recall, float(np.mean(dg <= tau))
 
 
-def run(folder: Path = DATA, backends=("none", "prior"), seed: int = 0, limit: int | None = None) -> dict:
-    """{(cut, backend): {"recall@τ": [...], "precision@τ": [...]}} over the scans."""
+def run(folder: Path = DATA, backends=("none", "prior"), seed: int = 0, limit: int | None = None,
+        configs: dict | None = None) -> dict:
+    """{(cut, backend): {"recall@τ": [...], "precision@τ": [...]}} over the scans;
+    ``configs``: a ``CompleteConfig`` per backend where not the defaults."""
     from zvec_core.io import read_cloud
 
     files = sorted(Path(folder).glob("*.ply"))[:limit]
@@ -104,7 +107,7 @@ def run(folder: Path = DATA, backends=("none", "prior"), seed: int = 0, limit: i
             removed = cut(pts, kind, rng)
             kept = pts[~removed]
             for backend in backends:
-                done, gen = complete_y_up(kept, backend)
+                done, gen = complete_y_up(kept, backend, (configs or {}).get(backend))
                 row = out.setdefault((kind, backend), {})
                 for tau in TAUS:
                     r, p = score(pts, removed, done, gen, tau * length)

@@ -115,6 +115,11 @@ def complete_vehicles_flow(store: str, items: list[dict], config: dict):
     ``prefect flow-run retry``) then redoes those only — the others are cache hits — and the
     next scan run takes every result from the store.
     """
+    from prefect.states import Failed
+
+    refused = _models_missing(config)
+    if refused:  # no GPU or no weights on this worker: one line for the whole batch
+        return Failed(message=refused)
     s = ArtifactStore(store)
     futures = {}
     for item in items:
@@ -127,10 +132,25 @@ def complete_vehicles_flow(store: str, items: list[dict], config: dict):
         if not fut.state.is_completed():
             failed[iid] = _task_error(fut)
     if failed:
-        from prefect.states import Failed
-
         return Failed(message="; ".join(f"vehicle {k}: {v}" for k, v in sorted(failed.items())))
     return {str(i["id"]): i["key"] for i in items}
+
+
+def _models_missing(config: dict) -> str | None:
+    """Why this worker cannot run the configured completer's models (the scan's preflight
+    ran on another machine), or None."""
+    from zvec_core.config import CompleteConfig
+    from zvec_core.errors import ModelUnavailableError
+    from zvec_core.preflight import genpc_ready
+
+    cfg = CompleteConfig.model_validate(config)
+    if cfg.backend != "genpc":
+        return None
+    try:
+        genpc_ready(cfg.genpc)
+    except ModelUnavailableError as exc:
+        return str(exc)
+    return None
 
 
 @task(name="complete-on-gpu-pool")

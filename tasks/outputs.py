@@ -225,14 +225,18 @@ def _write_vehicle(store: ArtifactStore, out_p: Path, scan: PointCloud, inst: di
     l1, l2 = chamfer(done.xyz, canon.xyz)
     # a completed vehicle's reason is the completer's note, if it has one (a vehicle seen at
     # one end only is kept as measured, and says so)
-    note = store.get_json(v["done_key"], "info.json").get("note")
+    info = store.get_json(v["done_key"], "info.json")
+    note = info.get("note")
+    # a generative backend's GPU memory and time per stage (genpc); absent for the others
+    model_figures = {k: info[k] for k in ("gpu_peak_mb", "stage_seconds") if info.get(k) is not None}
     doc.update(status="completed", reason=note, transform=json.loads(transform.model_dump_json()),
                cache=v.get("cache", "miss"),
                metrics={"n_generated": int(done.attributes["generated"].sum()),
                         "kl_vs_partial": kl_occupancy(canon.xyz, done.xyz),
                         "chamfer_l1_vs_partial": l1, "chamfer_l2_vs_partial": l2,
                         # on 16 384 even samples, GenPC's evaluation size (and 10× cheaper)
-                        **no_reference_metrics(uniform_resample(done.xyz)), "seconds": v.get("seconds")})
+                        **no_reference_metrics(uniform_resample(done.xyz)), "seconds": v.get("seconds"),
+                        **model_figures})
     return doc, RestoredInstance(inst["id"], rows, generated, confidence[gen])
 
 

@@ -427,7 +427,7 @@ def evaluate(
 @app.command()
 def ablation(
     instances: int = typer.Option(20, "--instances", "-n", help="Synthetic near-complete vehicles to test."),
-    completer: str = typer.Option("prior", help="Completer to run under each normalisation variant: prior or none."),
+    completer: str = typer.Option("prior", help="Completer to run under each normalisation variant: prior, genpc (GPU) or none."),
     seed: int = typer.Option(0, help="Random seed of vehicles and cuts."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
@@ -444,7 +444,7 @@ def ablation(
     from .complete import get_completer
     from .config import CompleteConfig, load_config
 
-    impl = get_completer(load_config(CompleteConfig, {"backend": completer}))
+    impl = _completer(completer)
     if instances < 1:
         raise ConfigError("--instances must be ≥ 1")
     with console.status(f"[bold]completing {instances} vehicles × 4 variants…", spinner="dots"):
@@ -460,6 +460,20 @@ def ablation(
     for variant, row in table.items():
         t.add_row(variant, *[f"{row[m][0]:.4f} ± {row[m][1]:.4f}" for m in METRICS])
     console.print(t)
+
+
+def _completer(name: str):
+    """The completer called ``name``; genpc is refused at once (one line, exit 2) where it
+    cannot run — no GPU or no weights — rather than after the input is read."""
+    from .complete import get_completer
+    from .config import CompleteConfig, load_config
+
+    cfg = load_config(CompleteConfig, {"backend": name})
+    if cfg.backend == "genpc":
+        from .preflight import genpc_ready
+
+        genpc_ready(cfg.genpc)
+    return get_completer(cfg)
 
 
 def _overrides(segmenter: Optional[str], completer: Optional[str]) -> dict:
@@ -483,7 +497,7 @@ def check(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run directory a run would write."),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML/JSON/YAML run settings."),
     segmenter: Optional[str] = typer.Option(None, help="classical (default) or sam3."),
-    completer: Optional[str] = typer.Option(None, help="prior (default) or none."),
+    completer: Optional[str] = typer.Option(None, help="prior (default; CPU), genpc (GPU and weights: `zvec models status`) or none."),
     store: Optional[str] = typer.Option(None, help="Artifact store: folder or fsspec URL (default $ZVEC_STORE or ~/.cache/zvec/store)."),
 ) -> None:
     """Preflight only: check in seconds what a run would need, and write nothing.
@@ -562,7 +576,16 @@ models_app = typer.Typer(help="Model weights on this machine: where they are, an
                          "(the only command that downloads; runs never do).", no_args_is_help=True)
 app.add_typer(models_app, name="models")
 
-_MODELS = {"sam3": ("facebook/sam3", ("config.json", "processor_config.json"))}
+def _model_table() -> dict[str, list[tuple[str, tuple[str, ...]]]]:
+    """Each backend's models: [(model id, config files)] (the defaults of the settings)."""
+    from .config import GenPCConfig
+    from .preflight import genpc_models
+
+    return {"sam3": [("facebook/sam3", ("config.json", "processor_config.json"))],
+            "genpc": [(model, configs) for _, model, configs in genpc_models(GenPCConfig())]}
+
+
+
 
 
 @models_app.command("status")
@@ -576,35 +599,44 @@ def models_status() -> None:
     table = Table(title=f"models (Hugging Face cache: {hf_cache_dir()})", title_justify="left")
     for col in ("name", "model id", "on this machine"):
         table.add_column(col)
-    for name, (model_id, configs) in _MODELS.items():
-        table.add_row(name, model_id, local_weights(model_id, configs) or "no")
+    for name, models in _model_table().items():
+        for model_id, configs in models:
+            table.add_row(name, model_id, local_weights(model_id, configs) or "no")
     console.print(table)
 
 
 @models_app.command("fetch")
 def models_fetch(
-    name: str = typer.Argument(..., help="sam3"),
-    model: Optional[str] = typer.Option(None, help="Model id or URL-less name to fetch instead of the default."),
+    name: str = typer.Argument(..., help="sam3 or genpc (SDXL, its depth ControlNet and VAE, Shap-E: ~25 GB)."),
+    model: Optional[str] = typer.Option(None, help="Model id to fetch instead of the default (sam3 only)."),
 ) -> None:
     """Download a backend's weights into the Hugging Face cache (needs internet; SAM 3 is
     gated: accept its licence on huggingface.co and `hf auth login` first).
 
-    Example: zvec models fetch sam3
+    Example: zvec models fetch genpc
     """
-    if name not in _MODELS:
-        raise ConfigError(f"unknown model {name!r}; known: {', '.join(_MODELS)}")
-    model_id = model or _MODELS[name][0]
+    table = _model_table()
+    if name not in table:
+        raise ConfigError(f"unknown model {name!r}; known: {', '.join(table)}")
+    if model and name != "sam3":
+        raise ConfigError("--model names one model: only for sam3 (set the complete.genpc model settings instead)")
     try:
         from huggingface_hub import snapshot_download
     except ImportError:
         raise ConfigError(f"fetching {name} needs huggingface_hub: pip install 'zvec[{name}]'") from None
-    with console.status(f"[bold]downloading {model_id}…", spinner="dots"):
-        try:
-            path = snapshot_download(model_id)
-        except Exception as exc:  # network, gating, a wrong id: one line
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise ConfigError(f"cannot fetch {model_id}: {type(exc).__name__}: {first[:200]}") from None
-    console.print(f"[green]fetched[/] {model_id} → {path}")
+    for model_id, configs in ([(model, ())] if model else table[name]):
+        # a diffusers pipeline keeps its models' weights in subfolders; a model repository
+        # at its top (some also hold single-file checkpoints and .bin copies: not fetched)
+        kw = {} if name == "sam3" else {"allow_patterns": ["*.json", "*.txt"] + (
+            ["*/*.safetensors"] if "model_index.json" in configs else ["*.safetensors"]),
+            "ignore_patterns": ["*.fp16.safetensors"]}
+        with console.status(f"[bold]downloading {model_id}…", spinner="dots"):
+            try:
+                path = snapshot_download(model_id, **kw)
+            except Exception as exc:  # network, gating, a wrong id: one line
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise ConfigError(f"cannot fetch {model_id}: {type(exc).__name__}: {first[:200]}") from None
+        console.print(f"[green]fetched[/] {model_id} → {path}")
 
 
 @app.command()
@@ -613,7 +645,7 @@ def run(
     out: Path = typer.Option(..., "--out", "-o", help="Run directory to write (manifest.json, scene_completed.*, instances/, report.html)."),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML/JSON/YAML run settings ([preprocess], [segment], [filter], [normalize], [complete], fanout)."),
     segmenter: Optional[str] = typer.Option(None, help="classical (default) or sam3."),
-    completer: Optional[str] = typer.Option(None, help="prior (default) or none."),
+    completer: Optional[str] = typer.Option(None, help="prior (default; CPU), genpc (GPU and weights: `zvec models status`) or none."),
     store: Optional[str] = typer.Option(None, help="Artifact store: folder or fsspec URL (default $ZVEC_STORE or ~/.cache/zvec/store)."),
 ) -> None:
     """Run the whole pipeline on one scan as the Prefect 'scan' flow.
@@ -859,7 +891,7 @@ def complete(
     partial: Path = typer.Argument(..., help="One vehicle's partial cloud (.ply .las .laz .pcd .parquet)."),
     out: Path = typer.Option(..., "--out", "-o", help="Completed cloud to write; attribute 'completed' marks generated points."),
     up: str = typer.Option("z", help="Up axis of the input: z (scans) or y."),
-    completer: str = typer.Option("prior", help="prior (default) or none."),
+    completer: str = typer.Option("prior", help="prior (default; CPU), genpc (GPU and weights) or none."),
     canonical: Optional[Path] = typer.Option(None, help="Also write the canonical completed cloud here."),
     ground: Optional[float] = typer.Option(
         None, help="Height of the ground under the vehicle on the up axis, in the file's (world) "
@@ -881,7 +913,7 @@ def complete(
 
     format_of(out)
     _check_up(up)
-    impl = get_completer(load_config(CompleteConfig, {"backend": completer}))
+    impl = _completer(completer)
     cloud = read_cloud(partial)
     t0 = time.perf_counter()
     canon, t = normalize(cloud.xyz, NormalizeConfig(input_frame=f"{up}_up"))
@@ -916,7 +948,7 @@ def complete(
 def robustness_cmd(
     inputs: list[Path] = typer.Argument(..., help="Partial vehicle clouds (e.g. ../shared/data/waymo_car/*.ply)."),
     up: str = typer.Option("z", help="Up axis of the inputs: z (scans) or y (the Waymo partials of GenPC)."),
-    completer: str = typer.Option("prior", help="prior or none."),
+    completer: str = typer.Option("prior", help="prior, genpc (GPU and weights) or none."),
     seed: int = typer.Option(0, help="Downsampling seed."),
     ground: Optional[float] = typer.Option(
         None, help="Height of the floor under the vehicles on the up axis, in the files' (world) "
@@ -947,7 +979,7 @@ def robustness_cmd(
     _check_up(up)
     if truth and len(truth) != len(inputs):
         raise ConfigError(f"--truth given {len(truth)} times for {len(inputs)} inputs: one per input, in order")
-    impl = get_completer(load_config(CompleteConfig, {"backend": completer}))
+    impl = _completer(completer)
     read = [read_cloud(p) for p in inputs]
     clouds = [c.xyz for c in read]
     # a truth file in the inputs' frame: the same origin as its input (local coordinates)

@@ -281,9 +281,109 @@ class PriorConfig(_Stage):
     seed: int = Field(0, description="random seed (sampling)")
 
 
+class GenPCViewConfig(_Stage):
+    """GenPC's depth prompting (its configs/config_lidar.yaml; NOTES.md): the camera that
+    sees most of the partial on a Fibonacci sphere, a depth map from it, holes inpainted."""
+
+    views: int = Field(1024, ge=4, description="cameras on the Fibonacci sphere (GenPC: 1024)")
+    distance: float = Field(1.6, gt=0, description="canonical units; camera distance from the centre (GenPC: 1.6)")
+    fov: float = Field(49.1, gt=0, lt=180, description="degrees; vertical field of view (GenPC: 49.1)")
+    min_elevation: float = Field(
+        0.0, ge=-90, lt=90, description="degrees; no camera below this (GenPC uses the whole sphere; under a "
+        "car is the ground, and a depth ControlNet asked for a car seen from beneath draws none)")
+    hpr_points: int = Field(10000, ge=100, description="farthest-point samples the view search runs on (GenPC: 10 000)")
+    hpr_radius: float = Field(100.0, gt=0, description="Open3D hidden_point_removal radius (GenPC: 100 for cars)")
+    resolution: int = Field(256, ge=16, description="px; depth map edge (GenPC: 256)")
+    padding: float = Field(0.15, ge=0, lt=0.5, description="fraction of the image left empty on each side (GenPC: 0.15)")
+    point_size: int = Field(2, ge=1, description="px; splat radius of a point in the depth map (GenPC: 2)")
+    mask_pixel_rate: int = Field(2, ge=1, description="holes: pixels within point_size × this of a point but not painted (GenPC: 2)")
+    inpaint: Literal["ns", "telea"] = Field("ns", description="cv2 inpainting: Navier–Stokes (GenPC's default) or Telea")
+    inpaint_radius: int = Field(2, ge=1, description="px; cv2 inpainting radius (GenPC: 2)")
+
+
+class GenPCImageConfig(_Stage):
+    """Depth → image: SDXL with a depth ControlNet (GenPC's ``controlnet`` option,
+    tools/controlnet_depth.py: EulerAncestral scheduler, 30 steps, fp16-fixed VAE)."""
+
+    model: str = Field("stabilityai/stable-diffusion-xl-base-1.0", description="SDXL base: Hub id or local folder")
+    controlnet: str = Field("xinsir/controlnet-depth-sdxl-1.0", description="depth ControlNet: Hub id or local folder")
+    vae: str | None = Field("madebyollin/sdxl-vae-fp16-fix", description="VAE (SDXL's own overflows in fp16); none: the base model's")
+    revision: str | None = Field(None, description="Hub revision of all three (none: main)")
+    prompt: str = Field("a photo of a car, 3d model, high resolution, highly detailed, realistic, clean look, no shadow, white background",
+                        description="text prompt (GenPC: 'A photo of {category}, 3d model, …')")
+    negative_prompt: str = Field("lowres, cropped, worst quality, low quality, blurry, multiple objects",
+                                 description="negative prompt")
+    steps: int = Field(30, ge=1, description="denoising steps (GenPC: 30)")
+    guidance: float = Field(5.0, ge=0, description="classifier-free guidance scale (diffusers' SDXL default 5.0)")
+    conditioning_scale: float = Field(1.0, ge=0, description="ControlNet conditioning scale (GenPC: 1.0)")
+    resolution: int = Field(1024, ge=32, description="px; generated image edge (SDXL's native size; multiple of 8)")
+    foreground_tolerance: float = Field(
+        0.12, gt=0, lt=1, description="a pixel whose colour is this far (RGB, 0–1) from the border's is foreground")
+
+
+class GenPCShapeConfig(_Stage):
+    """Image → 3D: Shap-E image-to-3D through diffusers (``ShapEImg2ImgPipeline``, on the
+    registry with the rest of the stack; Hunyuan3D-2 and TRELLIS need packages or code
+    from outside it — README: GenPC backend)."""
+
+    model: str = Field("openai/shap-e-img2img", description="Shap-E image-to-3D: Hub id or local folder")
+    revision: str | None = Field(None, description="Hub revision (none: main)")
+    steps: int = Field(64, ge=1, description="denoising steps (diffusers' Shap-E example: 64)")
+    guidance: float = Field(3.0, ge=0, description="guidance scale (diffusers' Shap-E example: 3.0)")
+    grid: int = Field(128, ge=8, description="SDF grid edge the mesh is extracted from (diffusers: 128)")
+    points: int = Field(50000, ge=100, description="points sampled on the generated mesh (with its colours)")
+    up_axis: Literal["x", "y", "z"] = Field("z", description="the generated object's up axis (Shap-E: z)")
+
+
+class GenPCFusionConfig(_Stage):
+    """Geometry-preserving fusion (paper Eq. 3; GenPC's reg_xyz.py): yaw starts × isotropic
+    scales with ICP, then a per-axis scale grid, then keep every observed point and add
+    generated ones only where the partial has none nearby."""
+
+    yaw_starts: int = Field(4, ge=1, description="yaw starts of the pose search (GenPC: 4)")
+    scales: tuple[float, float, int] = Field((0.8, 1.5, 11), description="isotropic scale search: low, high, count (GenPC: 0.8–1.5, 11)")
+    icp_starts: int = Field(
+        48, ge=1, description="ICP runs from this many of the yaw × scale × placement starts, those of lowest cost "
+        "before ICP (ours; GenPC runs ICP from every start: on the five synthetic views fed their true surface the same or a "
+        "better fit, fusion 4× faster)")
+    axis_scales: tuple[float, float, int] = Field((0.8, 1.2, 5), description="per-axis scale grid: low, high, count per axis (GenPC: 0.8–1.2; 10 there, 5 here: 125 ICPs)")
+    axis_prior: float = Field(
+        0.01, ge=0, description="weight of Σ log² of the per-axis scales in their cost (ours): an axis the partial "
+        "does not pin down, such as a side view's width, keeps the generated shape's proportions")
+    icp_distance: float = Field(0.075, gt=0, description="canonical units; ICP correspondence distance (GenPC: 0.075)")
+    icp_voxel: float = Field(0.03, gt=0, description="canonical units; both clouds are thinned to this for the search (GenPC: 0.03)")
+    inverse_weight: float = Field(
+        0.0, ge=0, description="weight of the generated→partial Chamfer term (GenPC: 0.5; 0 here: it shrinks a car "
+        "seen from one side onto the side seen — synthetic partials fed their own true surface, side view: CD-L1 "
+        "0.025 with 0.5, 0.003 with 0)")
+    colour_weight: float = Field(0.1, ge=0, description="β of paper Eq. 3: weight of the colour Chamfer term (the released code: 0)")
+    merge_radius: float = Field(0.01, gt=0, description="canonical units; generated points this close to a measured one are dropped (GenPC: 0.01)")
+    sor_k: int = Field(20, ge=2, description="statistical outlier removal of the generated points: neighbours")
+    sor_std: float = Field(2.5, gt=0, description="statistical outlier removal: std ratio (GenPC: 2.5)")
+    max_generated: int = Field(20000, ge=100, description="cap on generated points (GenPC: FPS to 20 000)")
+    confidence_scale: float = Field(0.05, gt=0, description="canonical units; a generated point's confidence halves about every 0.7 × this from the evidence")
+
+
+class GenPCConfig(_Stage):
+    """GenPC (Li, Zhu, Wei, CVPR 2025; liannuaa/GenPC, MIT) as a completer: depth prompting,
+    depth-conditioned image synthesis, image-to-3D, fusion. GPU only in practice."""
+
+    device: str = Field("auto", description="'auto' (cuda, else refuse), 'cuda', 'cuda:1', 'cpu' (tiny test models; hours with real ones)")
+    dtype: Literal["auto", "float32", "float16", "bfloat16"] = Field("auto", description="'auto': float16 on GPU, float32 on CPU")
+    offload: Literal["none", "model", "sequential"] = Field(
+        "none", description="diffusers CPU offloading: 'model' (whole models, little slower) or 'sequential' (least GPU memory, slow)")
+    download: bool = Field(False, description="fetch weights from the Hub when absent (off: runs never download; `zvec models fetch genpc` does)")
+    seed: int = Field(0, description="random seed of both generative models")
+    view: GenPCViewConfig = GenPCViewConfig()
+    image: GenPCImageConfig = GenPCImageConfig()
+    shape: GenPCShapeConfig = GenPCShapeConfig()
+    fusion: GenPCFusionConfig = GenPCFusionConfig()
+
+
 class CompleteConfig(_Stage):
-    backend: Literal["prior", "none"] = Field("prior", description="completer backend")
+    backend: Literal["prior", "genpc", "none"] = Field("prior", description="completer backend")
     prior: PriorConfig = PriorConfig()
+    genpc: GenPCConfig = GenPCConfig()
 
 
 class PreprocessConfig(_Stage):

@@ -275,9 +275,62 @@ def check_models(cfg: RunConfig) -> list[Check]:
                                                        if cfg.segment.backend == "classical" else ""))]
     if cfg.segment.backend == "sam3":
         rows = [sam3_weights(cfg.segment.sam3), torch_device(cfg.segment.sam3.device, "segment.sam3.device")]
-    rows.append(Check("completer", cfg.complete.backend + (" (CPU, no weights)"
-                                                            if cfg.complete.backend == "prior" else "")))
+    if cfg.complete.backend == "genpc" and cfg.fanout == "gpu-pool":
+        # the vehicles are completed on the GPU pool's workers, which check their own GPU
+        # and weights when their batch starts (flows.scan.complete_vehicles_flow)
+        rows.append(Check("completer", "genpc (GPU and weights checked by the GPU pool's worker)"))
+    elif cfg.complete.backend == "genpc":
+        rows.extend(genpc_ready(cfg.complete.genpc))
+    else:
+        rows.append(Check("completer", cfg.complete.backend + (" (CPU, no weights)"
+                                                                if cfg.complete.backend == "prior" else "")))
     return rows
+
+
+def genpc_models(genpc_cfg) -> list[tuple[str, str, tuple[str, ...]]]:
+    """(what, model id or folder, config files) of each model the genpc completer loads."""
+    img, shape = genpc_cfg.image, genpc_cfg.shape
+    rows = [("SDXL", img.model, ("model_index.json",)),
+            ("depth ControlNet", img.controlnet, ("config.json",))]
+    if img.vae:
+        rows.append(("VAE", img.vae, ("config.json",)))
+    rows.append(("Shap-E", shape.model, ("model_index.json",)))
+    return rows
+
+
+def genpc_ready(genpc_cfg) -> list[Check]:
+    """The genpc completer's GPU and weights, looked up offline; everything missing is
+    named in one line."""
+    import torch
+
+    for mod in ("diffusers", "transformers"):
+        if importlib.util.find_spec(mod) is None:
+            raise ModelUnavailableError(f"the genpc completer needs {mod}: pip install 'zvec[genpc]'")
+    if genpc_cfg.offload != "none" and importlib.util.find_spec("accelerate") is None:
+        raise ModelUnavailableError("complete.genpc.offload needs accelerate: pip install 'zvec[genpc]'")
+    missing, rows = [], []
+    device = genpc_cfg.device
+    if device == "auto" and not torch.cuda.is_available():
+        missing.append("a GPU (torch sees none; run on the GPU pool, or set complete.genpc.device = 'cpu')")
+    elif device.startswith("cuda") and not torch.cuda.is_available():
+        missing.append(f"a GPU (complete.genpc.device is {device!r} but torch sees none)")
+    else:
+        name = torch.cuda.get_device_name(0) if device != "cpu" else "cpu (hours per vehicle with the real models)"
+        rows.append(Check("device", name))
+    absent = []
+    for what, model, configs in genpc_models(genpc_cfg):
+        where = local_weights(model, configs)
+        if where is None and not genpc_cfg.download:
+            absent.append(model)
+        else:
+            rows.append(Check(f"genpc {what}", f"{model}: {where or 'not cached, download allowed'}"))
+    if absent:
+        missing.append(f"weights of {', '.join(absent)} (looked in {hf_cache_dir()} and as folders: run "
+                       "`zvec models fetch genpc` where there is internet, or set the complete.genpc "
+                       "model settings to folders holding them)")
+    if missing:
+        raise ModelUnavailableError("the genpc completer cannot run here: it needs " + "; and ".join(missing))
+    return [Check("completer", "genpc"), *rows]
 
 
 def sam3_weights(sam3_cfg) -> Check:
@@ -312,8 +365,7 @@ def local_weights(model: str, configs: tuple[str, ...]) -> str | None:
     folder = Path(model).expanduser()
     if folder.is_dir():
         has_cfg = any((folder / c).is_file() for c in configs)
-        has_w = any(folder.glob("*.safetensors")) or any(folder.glob("*.safetensors.index.json"))
-        return str(folder) if has_cfg and has_w else None
+        return str(folder) if has_cfg and _has_weights(folder) else None
     try:
         from huggingface_hub import snapshot_download
 
@@ -321,9 +373,15 @@ def local_weights(model: str, configs: tuple[str, ...]) -> str | None:
     except Exception:  # not cached (LocalEntryNotFoundError), or a bad id
         return None
     snap = Path(snap)
-    if any(snap.glob("*.safetensors")) or any(snap.glob("*.safetensors.index.json")):
+    if any((snap / c).is_file() for c in configs) and _has_weights(snap):
         return f"Hugging Face cache ({snap})"
     return None
+
+
+def _has_weights(folder: Path) -> bool:
+    """Safetensors weights in ``folder`` or its subfolders (a diffusers pipeline keeps one
+    folder per model)."""
+    return any(folder.rglob("*.safetensors")) or any(folder.rglob("*.safetensors.index.json"))
 
 
 def torch_device(device: str, key: str) -> Check:

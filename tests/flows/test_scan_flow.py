@@ -184,6 +184,25 @@ def test_robustness_of_a_runs_vehicle_goes_into_its_report(reference, tmp_path, 
     assert 'id="robustness"' in page and f"{res['0.5']['vs_raw_down']:.3g}" in page
 
 
+def test_genpc_completes_in_the_scan_flow_and_the_manifest_says_its_seconds(reference, garage, tmp_path):
+    """Issue 18: the genpc backend through the scan flow's completion tasks, its models
+    loaded once from folders (tiny random ones saved as the Hub lays them out); stages
+    before completion come from the store."""
+    from flows.scan import scan_flow
+    from tests.zvec_core import tiny_genpc
+
+    genpc = tiny_genpc.saved(tmp_path / "models")
+    store = str(_copied_store(reference, tmp_path))
+    m = scan_flow(str(garage[1]), str(tmp_path / "run"), {"complete": {"backend": "genpc", "genpc": genpc}}, store)
+    done = [d for d in m["instances"] if d["status"] == "completed"]
+    assert m["summary"]["failed"] == 0 and len(done) >= 5
+    for d in done:
+        assert set(d["metrics"]["stage_seconds"]) == {"depth_prompt", "depth_to_image", "image_to_3d", "fusion"}
+        assert d["metrics"]["n_generated"] > 0 and d["metrics"]["seconds"] > 0
+    assert m["config"]["complete"]["backend"] == "genpc"
+    check_run(tmp_path / "run")
+
+
 def test_config_change_recomputes_that_stage_and_after(garage, tmp_path):
     from flows.scan import scan_flow
 
@@ -379,6 +398,7 @@ def test_stage_code_versions_cover_every_module_they_run():
     module of the stage's package, its ``__init__``, what the stage's task imports (the
     figures in the segment artifact), and what those import, also inside a function."""
     import ast
+    import importlib.util
     import inspect
     import pkgutil
 
@@ -391,8 +411,9 @@ def test_stage_code_versions_cover_every_module_they_run():
 
     for stage, package in (("complete", zvec_core.complete), ("segment", zvec_core.segment)):
         assert Path(package.__file__).resolve() in files(stage), f"{stage}: {package.__name__}/__init__"
-        for info in pkgutil.iter_modules(package.__path__):
-            path = Path(package.__path__[0], info.name + ".py").resolve()
+        # every module of the package and of its subpackages (complete/genpc/ is one)
+        for info in pkgutil.walk_packages(package.__path__, package.__name__ + "."):
+            path = Path(importlib.util.find_spec(info.name).origin).resolve()
             assert path in files(stage), f"{stage} stage version misses {info.name}"
     tasks = {"preprocess": stages.preprocess_scan, "segment": stages.segment_scan,
              "normalize": stages.normalize_instances, "complete": stages.complete_instance}

@@ -277,7 +277,7 @@ def test_config_show_and_models_status(capsys, tmp_path, monkeypatch):
     assert "segment.resolution" in stdout and "0.1" in stdout
     monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hf"))
     code, stdout, _ = run_main(["models", "status"], capsys)
-    assert "facebook/sam3" in stdout
+    assert "facebook/sam3" in stdout and "xinsir/controlnet-depth-sdxl-1.0" in stdout and "shap-e" in stdout
     code, _, stderr = run_main(["models", "fetch", "gpt"], capsys)
     assert code == 2 and "unknown model 'gpt'; known: sam3" in stderr
 

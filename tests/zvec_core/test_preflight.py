@@ -66,6 +66,33 @@ def test_sam3_without_weights_fails_in_preflight_not_after_preprocessing(place, 
     assert "zvec models fetch sam3" in line
 
 
+def test_genpc_without_gpu_or_weights_fails_before_any_stage(place, capsys):
+    """Issue 18: `zvec run --completer genpc` where it cannot run — one line naming what is
+    missing, exit 2, nothing written; `zvec complete` likewise, before reading its input."""
+    line = _refused(["run", place / "scan.las", "--out", place / "run", "--completer", "genpc"], capsys, place)
+    assert "the genpc completer cannot run here" in line and "zvec models fetch genpc" in line
+    assert "stabilityai/stable-diffusion-xl-base-1.0" in line and "openai/shap-e-img2img" in line
+    import torch
+
+    if not torch.cuda.is_available():
+        assert "a GPU (torch sees none" in line
+    line = _refused(["complete", place / "scan.las", "--out", place / "done.ply", "--completer", "genpc"],
+                    capsys, place)
+    assert "the genpc completer cannot run here" in line
+
+
+def test_genpc_on_the_gpu_pool_is_checked_by_the_gpu_worker(place):
+    """A scan whose vehicles go to the GPU pool cannot check the GPU box from the CPU
+    worker: its preflight passes, and the GPU pool's batch refuses itself in one line."""
+    from flows.scan import _models_missing
+
+    _, rows = preflight(place / "scan.las", config={"fanout": "gpu-pool", "complete": {"backend": "genpc"}})
+    assert any(r.name == "completer" and "GPU pool's worker" in r.detail for r in rows)
+    why = _models_missing({"backend": "genpc"})
+    assert why.startswith("the genpc completer cannot run here") and "\n" not in why
+    assert _models_missing({"backend": "prior"}) is None
+
+
 def test_out_is_an_existing_file(place, capsys):
     (place / "taken").write_text("x")
     line = _refused(["run", place / "scan.las", "--out", place / "taken"], capsys, place)

@@ -6,6 +6,8 @@ completer returns them first, followed by the points it generated, with a per-po
 
 ``prior`` (default; CPU, no weights) — vehicle shape priors: bilateral symmetry and a
     fitted parametric body, adding points only where the surface was not observed.
+``genpc`` (GPU workers; diffusers weights) — GenPC: depth prompting, depth-conditioned
+    image synthesis, image-to-3D, fusion that keeps the observed points (:mod:`.genpc`).
 ``none`` — identity (no points added); shows the pipeline and the tables' mechanics.
 """
 
@@ -21,8 +23,9 @@ from ..config import CompleteConfig
 
 
 # which rule made a point (``Completion.rule``)
-RULE_OBSERVED, RULE_MIRROR, RULE_BODY = 0, 1, 2
-RULE_NAMES = {RULE_OBSERVED: "observed", RULE_MIRROR: "mirrored", RULE_BODY: "body"}
+RULE_OBSERVED, RULE_MIRROR, RULE_BODY, RULE_GENERATIVE = 0, 1, 2, 3
+RULE_NAMES = {RULE_OBSERVED: "observed", RULE_MIRROR: "mirrored", RULE_BODY: "body",
+              RULE_GENERATIVE: "generative"}
 
 
 @dataclass
@@ -91,6 +94,10 @@ def _build(config: CompleteConfig) -> Completer:
         from ._prior import PriorCompleter
 
         return PriorCompleter(config.prior)
+    if config.backend == "genpc":
+        from .genpc import GenPCCompleter
+
+        return GenPCCompleter(config.genpc)
     raise ValueError(f"unknown completer backend {config.backend!r}")
 
 

@@ -1,0 +1,68 @@
+"""Where and how GenPC's models run: device, dtype, offloading, loading errors."""
+
+from __future__ import annotations
+
+from ...config import GenPCConfig
+from ...errors import ModelUnavailableError
+
+HOW_TO_GET = ("run `zvec models fetch genpc` on a machine with internet (or copy the folders "
+              "here) and set the complete.genpc model settings to them, or keep the Hub ids with "
+              "the Hugging Face cache in place")
+
+
+def torch_or_fail():
+    try:
+        import diffusers  # noqa: F401
+        import torch
+        import transformers  # noqa: F401
+    except ImportError as exc:
+        raise ModelUnavailableError(f"the genpc completer needs diffusers and transformers ({exc}); "
+                                    "install the extra: pip install 'zvec[genpc]'") from None
+    return torch
+
+
+def device_and_dtype(config: GenPCConfig):
+    """(torch.device, torch.dtype) of ``config``; 'auto' refuses a machine without a GPU
+    (the real models take hours per vehicle on a CPU)."""
+    torch = torch_or_fail()
+    device = config.device
+    if device == "auto":
+        if not torch.cuda.is_available():
+            raise ModelUnavailableError(
+                "the genpc completer needs a GPU and torch sees none on this machine: run it on "
+                "the GPU pool (README: deployments), or set complete.genpc.device = 'cpu'")
+        device = "cuda"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ModelUnavailableError(f"complete.genpc.device is {device!r} but torch sees no GPU on "
+                                    "this machine")
+    name = config.dtype
+    if name == "auto":
+        name = "float16" if device.startswith("cuda") else "float32"
+    return torch.device(device), getattr(torch, name)
+
+
+def load_failed(what: str, model: str, exc: BaseException) -> ModelUnavailableError:
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return ModelUnavailableError(f"cannot load the GenPC {what} from {model!r} ({first[:160]}): {HOW_TO_GET}")
+
+
+def place(pipe, config: GenPCConfig, device, dtype):
+    """Move a diffusers pipeline to ``device``/``dtype`` or set up its CPU offloading."""
+    pipe.set_progress_bar_config(disable=True)
+    if pipe.dtype != dtype:  # (a cast to the dtype it has only makes diffusers warn)
+        pipe.to(dtype=dtype)
+    if config.offload == "none" or device.type == "cpu":
+        return pipe.to(device)
+    if config.offload == "model":
+        pipe.enable_model_cpu_offload(device=device)
+    else:
+        pipe.enable_sequential_cpu_offload(device=device)
+    return pipe
+
+
+def generator(device, seed: int):
+    torch = torch_or_fail()
+    # a CPU generator: the same seed gives the same noise on any device (diffusers
+    # randn_tensor draws on the generator's device and moves the tensor)
+    del device
+    return torch.Generator("cpu").manual_seed(seed)
