@@ -1,6 +1,6 @@
 """Pool fan-out overhead with real workers (issue 17's target: ≤ 1 s per vehicle).
 
-    .venv/bin/python -m benchmarks.deployments [--points 1.3e6]
+    .venv/bin/python -m benchmarks.deployments [--points 1.3e6] [--settings genpc.json]
 
 A real `prefect server start`, the two work pools and `prefect deploy --all` from
 deployments/prefect.yaml, real process workers for both pools; then the same garage through
@@ -25,7 +25,15 @@ from flows.local_prefect import LocalPrefect
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", type=float, default=1.3e6)
+    ap.add_argument("--settings", type=Path, default=None,
+                    help="run settings (TOML/JSON/YAML) merged into every run's config, e.g. a "
+                    "[complete] table choosing the genpc backend and its models")
     args = ap.parse_args()
+    extra = {}
+    if args.settings is not None:
+        from zvec_core.config import read_config_file
+
+        extra = read_config_file(args.settings)
     from zvec_core.synth import GarageConfig, make_garage, save_scan
 
     with tempfile.TemporaryDirectory() as d:
@@ -50,7 +58,7 @@ def main() -> None:
                                              ("gpu-pool", "gpu-pool", "s2", "r2"),
                                              ("gpu-pool rerun, new OUT", "gpu-pool", "s2", "r3")):
                 params = {"scan": str(scan), "out": str(d / out), "store": str(d / store),
-                          "config": {"fanout": fanout}}
+                          "config": {**extra, "fanout": fanout}}
                 t0 = time.perf_counter()
                 res = p.cli("prefect", "deployment", "run", "scan/zvec-scan", "--params",
                             json.dumps(params), "--watch")
@@ -58,6 +66,13 @@ def main() -> None:
                 assert res.returncode == 0, res.stdout + res.stderr + p.tail()
             m = json.loads((d / "r2" / "manifest.json").read_text())
         vehicles = m["summary"]["completed"]
+        failed = [(d["id"], d["reason"]) for d in m["instances"] if d["status"] == "failed"]
+        if failed:
+            print(f"{len(failed)} vehicles failed on the gpu pool, e.g. vehicle {failed[0][0]}: {failed[0][1]}")
+        backend = m["config"]["complete"]["backend"]
+        secs = [d["metrics"].get("stage_seconds") for d in m["instances"] if d["status"] == "completed"]
+        if backend != "prior" and secs:
+            print(f"{backend}: stage seconds of the first vehicle on the gpu worker {secs[0]}")
         over = (rows["gpu-pool"] - rows["in-process"]) / max(vehicles, 1)
         print(f"{n:,} points, {vehicles} vehicles (seconds from `prefect deployment run` to the "
               "end of --watch, worker poll and process start included)\n")

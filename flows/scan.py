@@ -46,7 +46,7 @@ from tasks.stages import (
 )
 from zvec_core import interrupt
 from zvec_core.config import RunConfig, worker_threads
-from zvec_core.errors import StageError, ZvecError
+from zvec_core.errors import InputError, StageError, ZvecError
 from zvec_core.io import file_sha256, format_of
 from zvec_core.preflight import preflight
 from zvec_core.progress import report
@@ -70,15 +70,16 @@ class VehiclesFailed(RuntimeError):
 def stage(name: str, scan: str | None = None, timeline: dict | None = None):
     """Name the stage that is running (the CLI's progress line reads the log message) and
     turn an unexpected exception in it into :class:`StageError` naming it; bad input
-    (:class:`ZvecError`) passes through, with the scan's path when it names no file. The
-    stage's wall seconds go into ``timeline[name]`` when it ends."""
+    (:class:`ZvecError`) passes through — a problem of the input with the scan's path when it
+    names no file (a setting or a missing model is not the scan's). The stage's wall seconds
+    go into ``timeline[name]`` when it ends."""
     interrupt.set_stage(name)  # first: a signal right after the log line names this stage
     get_run_logger().info("stage %s", name)
     t0 = time.perf_counter()
     try:
         yield
     except ZvecError as exc:
-        if exc.path is None and scan is not None:
+        if exc.path is None and scan is not None and isinstance(exc, InputError):
             raise type(exc)(exc.problem, scan) from None
         raise
     except Exception as exc:
