@@ -97,6 +97,7 @@ def info(
     }
     las = cloud.meta.get("las")
     from .io import crs_label
+    from .report import fmt
 
     crs = crs_label(cloud.meta)
     summary = {
@@ -145,7 +146,7 @@ def info(
         for col in ("name", "dtype", "min", "max"):
             table.add_column(col, justify="left" if col in ("name", "dtype") else "right")
         for name, a in attrs.items():
-            table.add_row(name, a["dtype"], _fmt(a["min"]), _fmt(a["max"]))
+            table.add_row(name, a["dtype"], fmt(a["min"], 6), fmt(a["max"], 6))
         console.print(table)
 
 
@@ -160,10 +161,6 @@ def _record_doc(rec: dict) -> dict:
 def _num(v):
     v = v.item() if hasattr(v, "item") else v
     return v if isinstance(v, (int, float)) else float(v)
-
-
-def _fmt(v) -> str:
-    return f"{v:,}" if isinstance(v, int) else f"{v:.6g}"
 
 
 @app.command()
