@@ -130,9 +130,13 @@ def _refine_by_sharpness(q: np.ndarray, d: np.ndarray, *, span_deg: float = 6.0,
     for proj in (c * q[None, :, 0] + s * q[None, :, 1], -s * q[None, :, 0] + c * q[None, :, 1]):
         b = np.floor((proj - proj.min(axis=1, keepdims=True)) / bin_m).astype(np.int64)
         width = int(b.max()) + 1
-        counts = np.bincount((b + width * np.arange(len(angles))[:, None]).ravel(),
-                             minlength=width * len(angles)).reshape(len(angles), width)
-        score += (counts.astype(np.float64) ** 2).sum(axis=1)
+        keys = (b + width * np.arange(len(angles))[:, None]).ravel()
+        if width > 4 * len(q):  # far more bins than points (a long object, few points): count the filled ones
+            filled, counts = np.unique(keys, return_counts=True)
+            score += np.bincount(filled // width, weights=counts.astype(np.float64) ** 2, minlength=len(angles))
+        else:
+            counts = np.bincount(keys, minlength=width * len(angles)).reshape(len(angles), width)
+            score += (counts.astype(np.float64) ** 2).sum(axis=1)
     a = float(angles[int(np.argmax(score))])
     best, other = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
     if np.ptp(q @ best) < np.ptp(q @ other):

@@ -301,3 +301,20 @@ def test_a_y_up_input_without_the_axis_change_turns_about_y(rng):
     can, t = normalize(pts, NormalizeConfig(input_frame="y_up", axis_change=False, scale=False))
     np.testing.assert_allclose(can[:, 1], pts[:, 1] - (pts[:, 1].max() + pts[:, 1].min()) / 2, atol=1e-9)
     assert np.ptp(can[:, 0]) == pytest.approx(4.4, abs=0.02) and np.ptp(can[:, 2]) == pytest.approx(1.8, abs=0.02)
+
+
+def test_sharpness_search_counts_sparse_and_dense_alike(rng):
+    """The heading's peak search counts filled bins only when bins far outnumber points; the
+    same points repeated ten times (every count ×10, every score ×100) take the dense count
+    and must give the same heading."""
+    from zvec_core.normalize import _refine_by_sharpness
+
+    a = np.radians(3.0)
+    along = np.r_[rng.uniform(-2.4, 2.4, 60), np.full(20, -2.4), np.full(20, 2.4)]
+    across = np.r_[np.full(60, 0.9), rng.uniform(-0.9, 0.9, 40)]
+    q = np.c_[along * np.cos(a) - across * np.sin(a), along * np.sin(a) + across * np.cos(a)]
+    d = np.array([1.0, 0.0])
+    sparse = _refine_by_sharpness(q, d)  # 100 points, 480+ bins: filled-bin count
+    dense = _refine_by_sharpness(np.repeat(q, 10, axis=0), d)  # 1 000 points: dense count
+    np.testing.assert_array_equal(sparse, dense)
+    assert np.degrees(np.arctan2(sparse[1], sparse[0])) == pytest.approx(3.0, abs=0.15)
