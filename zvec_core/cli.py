@@ -438,8 +438,6 @@ def ablation(
     Example: zvec ablation --instances 10
     """
     from .ablation import METRICS, ablation_cases, run_ablation
-    from .complete import get_completer
-    from .config import CompleteConfig, load_config
 
     impl = _completer(completer)
     if instances < 1:
@@ -580,8 +578,6 @@ def _model_table() -> dict[str, list[tuple[str, tuple[str, ...]]]]:
 
     return {"sam3": [("facebook/sam3", ("config.json", "processor_config.json"))],
             "genpc": [(model, configs) for _, model, configs in genpc_models(GenPCConfig())]}
-
-
 
 
 
@@ -902,8 +898,7 @@ def complete(
     Example: zvec complete car.ply --out car_completed.ply --up y
     """
     from .cloud import PointCloud
-    from .complete import get_completer
-    from .config import CompleteConfig, NormalizeConfig, load_config
+    from .config import NormalizeConfig
     from .io import format_of, read_cloud, write_cloud
     from .normalize import normalize
     from .recompose import generated_attributes
@@ -968,8 +963,7 @@ def robustness_cmd(
     Example: zvec robustness car.ply --truth car_surface.ply --up z"""
     if report is not None and not (report / "manifest.json").is_file():
         raise ConfigError(f"{report}: not a ZVeC run directory (no manifest.json) for --report")
-    from .complete import get_completer
-    from .config import CompleteConfig, NormalizeConfig, load_config
+    from .config import NormalizeConfig
     from .io import read_cloud
     from .robustness import kl_noise_floor, robustness
 

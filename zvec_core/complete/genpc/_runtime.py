@@ -60,9 +60,7 @@ def place(pipe, config: GenPCConfig, device, dtype):
     return pipe
 
 
-def generator(device, seed: int):
-    torch = torch_or_fail()
-    # a CPU generator: the same seed gives the same noise on any device (diffusers
-    # randn_tensor draws on the generator's device and moves the tensor)
-    del device
-    return torch.Generator("cpu").manual_seed(seed)
+def generator(seed: int):
+    """A CPU generator: the same seed gives the same noise on any device (diffusers'
+    ``randn_tensor`` draws on the generator's device and moves the tensor)."""
+    return torch_or_fail().Generator("cpu").manual_seed(seed)

@@ -27,7 +27,7 @@ class DepthToImage:
         self._placed = False
 
     def load(self):
-        torch = _runtime.torch_or_fail()
+        _runtime.torch_or_fail()
         from diffusers import (AutoencoderKL, ControlNetModel, EulerAncestralDiscreteScheduler,
                                StableDiffusionXLControlNetPipeline)
 
@@ -55,7 +55,6 @@ class DepthToImage:
         if not self._placed:
             self._pipe = _runtime.place(self._pipe, self.config, device, dtype)
             self._placed = True
-        del torch
         return self._pipe
 
     def generate(self, depth: np.ndarray) -> np.ndarray:
@@ -65,13 +64,12 @@ class DepthToImage:
 
         pipe = self.load()
         cfg = self.config.image
-        device, _ = _runtime.device_and_dtype(self.config)
         res = cfg.resolution // 8 * 8
         control = Image.fromarray(np.asarray(depth, np.uint8)).convert("RGB").resize((res, res), Image.BICUBIC)
         out = pipe(cfg.prompt, negative_prompt=cfg.negative_prompt, image=control,
                    controlnet_conditioning_scale=cfg.conditioning_scale, width=res, height=res,
                    num_inference_steps=cfg.steps, guidance_scale=cfg.guidance,
-                   generator=_runtime.generator(device, self.config.seed), output_type="np")
+                   generator=_runtime.generator(self.config.seed), output_type="np")
         image = np.asarray(out.images[0], np.float32)
         return np.clip(np.round(image * 255), 0, 255).astype(np.uint8)
 

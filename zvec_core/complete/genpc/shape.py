@@ -69,7 +69,7 @@ class ImageTo3D:
         cfg = self.config.shape
         device, dtype = _runtime.device_and_dtype(self.config)
         latents = pipe(Image.fromarray(np.asarray(image, np.uint8)), num_inference_steps=cfg.steps,
-                       guidance_scale=cfg.guidance, generator=_runtime.generator(device, self.config.seed),
+                       guidance_scale=cfg.guidance, generator=_runtime.generator(self.config.seed),
                        output_type="latent").images
         renderer = pipe.shap_e_renderer.to(device=device, dtype=dtype)
         with torch.no_grad():
