@@ -53,8 +53,6 @@ class ImageTo3D:
             except (OSError, ValueError) as exc:
                 raise _runtime.load_failed("image-to-3D model (Shap-E)", cfg.model, exc) from None
         if not self._placed:
-            # the renderer is queried directly (decode_mesh): keep it on the device even
-            # when the pipeline's models are offloaded
             self._pipe = _runtime.place(self._pipe, self.config, device, dtype)
             self._placed = True
         return self._pipe
@@ -71,6 +69,8 @@ class ImageTo3D:
         latents = pipe(Image.fromarray(np.asarray(image, np.uint8)), num_inference_steps=cfg.steps,
                        guidance_scale=cfg.guidance, generator=_runtime.generator(self.config.seed),
                        output_type="latent").images
+        # the renderer is queried directly (decode_mesh) and diffusers leaves it out of CPU
+        # offloading: on the device whatever ``offload`` says
         renderer = pipe.shap_e_renderer.to(device=device, dtype=dtype)
         with torch.no_grad():
             verts, faces, colours = decode_mesh(renderer, latents[0][None].to(device=device, dtype=dtype),
