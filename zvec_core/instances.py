@@ -305,12 +305,21 @@ def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: in
     """``idx`` as it is, or in pieces if its footprint is wider than ``w_max`` or longer than
     ``l_max`` and a gap crosses it: along each rectangle axis, the emptiest 5 cm slice in
     the middle 70 % (at most 15 % of the median slice's points) with ≥ ``w_min`` of
-    footprint on either side; each side is tried again (``depth`` levels)."""
+    footprint on either side; each side is tried again (``depth`` levels). A footprint two
+    vehicle widths long and shallower than ``end_pair_max_depth`` (the ends of two vehicles
+    side by side) is parted too, but only at an empty gap (``end_pair_gap``): on levels of
+    tune's ranges with 5.9–6.0 m vans and pickups only, 6 of 40 vehicles were merged this
+    way, none after."""
     if depth == 0 or len(xy) < 2 * config.n_min:
         return [idx]
     length, width, _, angle = footprint(xy)
-    if width <= config.w_max and length <= config.l_max:
+    too_big = width > config.w_max or length > config.l_max
+    # or the ends of two vehicles side by side seen from the aisle (long vans nose out of
+    # their bays): two widths long, shallow — parted only at an empty gap
+    pair_of_ends = length >= 2 * config.w_min + 0.15 and width < config.end_pair_max_depth
+    if not (too_big or pair_of_ends):
         return [idx]
+    max_ratio = 0.15 if too_big else config.end_pair_gap
     a = np.radians(angle)
     best = None
     for axis in (np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])):
@@ -326,7 +335,7 @@ def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: in
         if cut - lo < config.w_min or hi - cut < config.w_min:
             continue
         ratio = counts[k] / max(np.median(counts[counts > 0]), 1)
-        if ratio <= 0.15 and (best is None or ratio < best[0]):
+        if ratio <= max_ratio and (best is None or ratio < best[0]):
             best = (ratio, u < cut)
     if best is None and width > config.w_max:  # either axis: trimmed, the "width" may be the longer
         found = [g for g in (_gap_beside(xy @ np.array([np.cos(a), np.sin(a)]), config),

@@ -361,3 +361,20 @@ def test_split_wide_leaves_a_wide_blob_without_a_gap_whole():
     blob = np.random.default_rng(11).random((5000, 2)) * [4.5, 3.0]
     parts = _split_wide(blob, np.arange(len(blob)), CFG)
     assert len(parts) == 1 and len(parts[0]) == 5000
+
+
+def test_split_wide_parts_the_ends_of_two_vehicles_seen_side_by_side(rng):
+    """Two long vans nose out in neighbouring bays, seen from the aisle: their visible ends
+    (2.0 m across, 1.2 m deep) come as one piece 4.3 m long and 1.2 m deep — no wider than
+    one vehicle, so only an empty gap parts it (a gap with a few returns, which a wider piece
+    would still be cut at, is not enough), and one vehicle seen from its side never is."""
+    from zvec_core.instances import _split_wide
+
+    xy, car = _cars_side_by_side(rng, [0.3], n=2000, width=2.0, length=1.2)
+    assert _cars_of(_split_wide(xy, np.arange(len(xy)), CFG), car) == [(0,), (1,)]
+    xy, car = _cars_side_by_side(rng, [0.3], n=2000, width=2.0, length=1.2, fill=[40])
+    assert _cars_of(_split_wide(xy, np.arange(len(xy)), CFG), car) == [(0, 1)]
+    # one car's side (4.6 m) and half its roof (1.7 m), thinner where the windows are
+    side = rng.random((6000, 2)) * [4.6, 1.7]
+    keep = (np.abs(side[:, 0] - 2.3) > 0.8) | (rng.random(6000) < 0.3)
+    assert len(_split_wide(side[keep], np.arange(int(keep.sum())), CFG)) == 1
