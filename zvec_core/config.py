@@ -209,8 +209,9 @@ class FilterConfig(_Stage):
         2.0, gt=0, description="m; a piece at least two vehicle widths long and shallower than this may be the ends of "
         "two vehicles side by side (long vans nose out, seen from the aisle): it is parted at an empty gap")
     end_pair_gap: float = Field(
-        0.02, ge=0, le=1, description="the gap that parts such a piece: its emptiest 5 cm slice holds at most this share "
-        "of the median slice's points (pieces wider than w_max: 0.15)")
+        0.10, ge=0, le=1, description="the gap that parts such a piece: its emptiest 5 cm slice holds at most this share "
+        "of the median slice's points (pieces wider than w_max: 0.15; on the --tight development set 0.02 / 0.10 / 0.15 "
+        "found 142 / 144 / 144 of 151 vehicles with 3 / 2 / 3 false instances)")
     end_view_min_depth: float = Field(
         0.9, ge=0, description="m; a vehicle seen at one end only (as wide as a vehicle, shallower "
         "than w_min) is kept from this depth on — its end face with the bonnet or rear window "

@@ -372,7 +372,7 @@ def test_split_wide_parts_the_ends_of_two_vehicles_seen_side_by_side(rng):
 
     xy, car = _cars_side_by_side(rng, [0.3], n=2000, width=2.0, length=1.2)
     assert _cars_of(_split_wide(xy, np.arange(len(xy)), CFG), car) == [(0,), (1,)]
-    xy, car = _cars_side_by_side(rng, [0.3], n=2000, width=2.0, length=1.2, fill=[40])
+    xy, car = _cars_side_by_side(rng, [0.3], n=2000, width=2.0, length=1.2, fill=[80])
     assert _cars_of(_split_wide(xy, np.arange(len(xy)), CFG), car) == [(0, 1)]
     # one car's side (4.6 m) and half its roof (1.7 m), thinner where the windows are
     side = rng.random((6000, 2)) * [4.6, 1.7]
