@@ -20,7 +20,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .errors import ConfigError, StageError, ZvecError
+from .errors import ConfigError, StageError, ZvecError, first_line
 
 # Without PREFECT_API_URL the scan flow runs against Prefect's temporary (ephemeral) server,
 # which Prefect gives 20 s to start; on a busy 2-core machine it took longer (the full suite
@@ -627,7 +627,7 @@ def models_fetch(
             try:
                 path = snapshot_download(model_id, **kw)
             except Exception as exc:  # network, gating, a wrong id: one line
-                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                first = first_line(exc)
                 raise ConfigError(f"cannot fetch {model_id}: {type(exc).__name__}: {first[:200]}") from None
         console.print(f"[green]fetched[/] {model_id} → {path}")
 

@@ -16,7 +16,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from .errors import ConfigError, FileAccessError
+from .errors import ConfigError, FileAccessError, first_line
 
 
 def worker_threads() -> int:
@@ -441,7 +441,7 @@ def read_config_file(path: str | os.PathLike) -> dict:
             data = yaml.safe_load(text)
             data = {} if data is None else data
     except Exception as exc:  # tomllib, json and yaml each raise their own parse errors
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        first = first_line(exc)
         raise ConfigError(f"{path}: cannot parse ({first[:200]})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: settings must be a table of keys, got {type(data).__name__}")

@@ -11,6 +11,13 @@ from __future__ import annotations
 import os
 
 
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (its type's name when it has none): what a
+    one-line error quotes of a library's multi-line one."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 class ZvecError(Exception):
     """Base class of all ZVeC errors a user can act on."""
 

@@ -26,7 +26,7 @@ import laspy
 import numpy as np
 
 from ..cloud import PointCloud
-from ..errors import CorruptFileError, InputError
+from ..errors import CorruptFileError, InputError, first_line
 from ._common import atomic_write, read_head
 from ..progress import report
 
@@ -344,5 +344,4 @@ def _fit_dimension(las: laspy.LasData, name: str, values: np.ndarray) -> np.ndar
 
 
 def _short(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-    return text[:200]
+    return first_line(exc)[:200]

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..bev import BEVImage
 from ..config import ClassicalSegmenterConfig, Sam3SegmenterConfig
-from ..errors import ModelUnavailableError
+from ..errors import ModelUnavailableError, first_line
 from . import InstanceMask
 
 _HOW_TO_GET = (
@@ -165,7 +165,7 @@ class Sam3Segmenter:
                 self._model = Sam3Model.from_pretrained(self.config.model, dtype=dtype,
                                                         local_files_only=offline)
             except (OSError, ValueError) as exc:
-                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                first = first_line(exc)
                 raise ModelUnavailableError(
                     f"cannot load SAM 3 from {self.config.model!r} ({first[:160]}). {_HOW_TO_GET}"
                 ) from None

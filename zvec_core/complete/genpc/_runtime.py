@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ...config import GenPCConfig
-from ...errors import ModelUnavailableError
+from ...errors import ModelUnavailableError, first_line
 
 HOW_TO_GET = ("run `zvec models fetch genpc` on a machine with internet (or copy the folders "
               "here) and set the complete.genpc model settings to them, or keep the Hub ids with "
@@ -42,7 +42,7 @@ def device_and_dtype(config: GenPCConfig):
 
 
 def load_failed(what: str, model: str, exc: BaseException) -> ModelUnavailableError:
-    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    first = first_line(exc)
     return ModelUnavailableError(f"cannot load the GenPC {what} from {model!r} ({first[:160]}): {HOW_TO_GET}")
 
 
