@@ -212,6 +212,15 @@ class FilterConfig(_Stage):
         0.10, ge=0, le=1, description="the gap that parts such a piece: its emptiest 5 cm slice holds at most this share "
         "of the median slice's points (pieces wider than w_max: 0.15; on the --tight development set 0.02 / 0.10 / 0.15 "
         "found 142 / 144 / 144 of 151 vehicles with 3 / 2 / 3 false instances)")
+    join_max_gap: float = Field(
+        1.6, ge=0, description="m; two pieces this close whose union is a vehicle along its row, with "
+        "nothing between them, are joined (a middle-row vehicle seen at both ends; 0: never)")
+    join_max_row_angle: float = Field(
+        20.0, ge=0, le=90, description="degrees; the joined pieces' long axis must lie within this of "
+        "the whole vehicles' around them (two neighbours' ends side by side lie across it)")
+    join_max_between: float = Field(
+        0.10, ge=0, description="the space between joined pieces may hold at most this share of their "
+        "points at body height (an unseen middle is empty; a wall between two vehicles is not)")
     end_view_min_depth: float = Field(
         0.9, ge=0, description="m; a vehicle seen at one end only (as wide as a vehicle, shallower "
         "than w_min) is kept from this depth on — its end face with the bonnet or rear window "

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel
 
-from .bev import BEVImage
+from .bev import BEVImage, gather_csr
 from .config import FilterConfig
 from .preprocess import Plane
 from .segment import InstanceMask
@@ -210,11 +210,13 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     rot = leveling_rotation(ground.normal)[:2].T
     split = []
     for idx, score in lifted:
-        split += [(part, score) for part in _split_wide(xyz[idx] @ rot, idx, config)]
+        split += [(part, score, instance_stats(xyz[part], ground, config))
+                  for part in _split_wide(xyz[idx] @ rot, idx, config)]
+    if config.join_max_gap > 0:
+        split = _join_ends(xyz, split, ground, rot, config, bev)
     split.sort(key=lambda t: -len(t[0]))
     out = []
-    for k, (idx, score) in enumerate(split):
-        stats = instance_stats(xyz[idx], ground, config)
+    for k, (idx, score, stats) in enumerate(split):
         if is_end_view(stats, config):
             stats.view = "end"
         reason = check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config, stats.yaw_deg)
@@ -346,3 +348,145 @@ def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: in
     left = best[1]
     return (_split_wide(xy[left], idx[left], config, depth - 1)
             + _split_wide(xy[~left], idx[~left], config, depth - 1))
+
+
+def _row_yaw(centres: np.ndarray, yaws: np.ndarray, at: np.ndarray, radius: float = 10.0) -> float | None:
+    """The long-axis angle (degrees, mod 180) most of the whole vehicles within ``radius`` of
+    ``at`` share (``centres``/``yaws`` of confidently whole vehicles): the yaw with the most
+    others within 15° of it, averaged over those; None if fewer than two agree. (A mean
+    would be pulled by a skewed footprint.)"""
+    near = np.linalg.norm(centres - at, axis=1) < radius if len(centres) else np.zeros(0, bool)
+    y = yaws[near]
+    if len(y) < 2:
+        return None
+    diff = np.abs((y[:, None] - y[None, :] + 90.0) % 180.0 - 90.0)
+    support = (diff <= 15.0).sum(1)
+    best = int(np.argmax(support))
+    if support[best] < 2:
+        return None
+    a = np.radians(y[diff[best] <= 15.0] * 2.0)
+    return float(np.degrees(np.arctan2(np.sin(a).mean(), np.cos(a).mean())) / 2.0)
+
+
+def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceStats]], ground: Plane,
+               rot: np.ndarray, config: FilterConfig, bev: BEVImage | None = None,
+               ) -> list[tuple[np.ndarray, float, InstanceStats]]:
+    """Join two pieces of one vehicle seen at both ends with its middle unseen.
+
+    A vehicle in a middle row is seen from its own aisle at one end and, over the low wall
+    between the rows, from the far aisle at the other; its roof above the scanner and its
+    sides behind its neighbours are not seen, so the two ends are two pieces, each
+    vehicle-shaped enough to pass the filter. Two pieces are joined when the gap between
+    them is at most ``join_max_gap``, their union passes the filter, it lies along the
+    vehicles around it (its long axis within ``join_max_row_angle`` of the long axis most
+    whole vehicles within 10 m share — two neighbours' ends side by side lie across the
+    row) and the space between them is empty at body height (a vehicle's unseen middle
+    holds no other returns; the low wall between two vehicles' ends does). Nearest pair
+    first, again until none joins. ``items``: (point indices, score, stats) per piece;
+    ``bev`` (the raster of ``xyz``) finds the points near a union without a pass over the
+    whole cloud."""
+    from scipy.spatial import cKDTree
+
+    items = list(items)
+    st = [s for _, _, s in items]
+    alive = [s.n_points >= config.n_min for s in st]
+    xy_of, trees, boxes = {}, {}, {}
+
+    def piece(k: int):
+        if k not in trees:
+            xy = xyz[items[k][0]] @ rot
+            xy_of[k] = xy[:: max(1, len(xy) // 1500)]
+            trees[k] = cKDTree(xy_of[k])
+            boxes[k] = (xy.min(0), xy.max(0))
+        return xy_of[k], trees[k], boxes[k]
+
+    def gap(a: int, b: int) -> float | None:
+        if np.hypot(*np.subtract(st[a].center_xy, st[b].center_xy)) > config.l_max:
+            return None
+        (_, _, (lo_a, hi_a)), (xb, _, (lo_b, hi_b)) = piece(a), piece(b)
+        if np.any(np.maximum(lo_a - hi_b, lo_b - hi_a) > config.join_max_gap):
+            return None
+        d, _ = trees[a].query(xb, k=1, distance_upper_bound=config.join_max_gap)
+        return float(d.min()) if np.isfinite(d.min()) else None
+
+    pairs = {}
+    live = [k for k in range(len(items)) if alive[k]]
+    if len(live) >= 2:
+        near = cKDTree(np.array([st[k].center_xy for k in live])).query_pairs(config.l_max)
+        for i, j in near:
+            a, b = sorted((live[i], live[j]))
+            if (g := gap(a, b)) is not None:
+                pairs[(a, b)] = g
+
+    owner = np.full(len(xyz), -1, np.int32)
+    for k, (idx, _, _) in enumerate(items):
+        owner[idx] = k
+
+    def between(a: int, b: int, u: InstanceStats) -> int:
+        """Points of neither piece inside the union's rectangle at body height."""
+        t = np.radians(u.yaw_deg)
+        axes = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+        half = np.hypot(u.length, u.width) / 2
+        if bev is not None:
+            lo = (np.asarray(u.center_xy) - half - bev.origin_xy) / bev.resolution
+            hi = (np.asarray(u.center_xy) + half - bev.origin_xy) / bev.resolution
+            h, w = bev.shape
+            c0, r0 = np.clip(np.floor(lo).astype(int), 0, [w - 1, h - 1])
+            c1, r1 = np.clip(np.ceil(hi).astype(int), 0, [w - 1, h - 1])
+            rr, cc = np.mgrid[r0:r1 + 1, c0:c1 + 1]
+            near = gather_csr(bev.indptr, bev.indices, (rr * w + cc).ravel())
+        else:
+            near = np.arange(len(xyz))
+        near = near[(owner[near] != a) & (owner[near] != b)]
+        rel = (xyz[near] @ rot - np.asarray(u.center_xy)) @ axes
+        hh = ground.height(xyz[near])
+        inside = ((np.abs(rel[:, 0]) <= u.length / 2) & (np.abs(rel[:, 1]) <= u.width / 2)
+                  & (hh >= config.elevated_height - 0.2) & (hh <= 1.0))
+        return int(np.count_nonzero(inside))
+
+    tried: dict[tuple[int, int], bool] = {}
+    union: dict[tuple[int, int], InstanceStats] = {}
+    while True:
+        whole = [k for k, s in enumerate(st) if alive[k] and s.length >= 3.8
+                 and s.length >= 1.8 * s.width and check(s, config) is None]
+        centres = np.array([st[k].center_xy for k in whole]).reshape(-1, 2)
+        yaws = np.array([st[k].yaw_deg for k in whole])
+        joined = None
+        for (a, b), _ in sorted(pairs.items(), key=lambda t: t[1]):
+            if tried.get((a, b)) is False:
+                continue
+            idx = np.concatenate([items[a][0], items[b][0]])
+            if (a, b) not in union:  # a rough rectangle first: most pairs are far too big
+                (_, _), (w, h), _ = cv2.minAreaRect(np.concatenate([piece(a)[0], piece(b)[0]]).astype(np.float32))
+                if max(w, h) > config.l_max + 0.5 or min(w, h) > config.w_max + 0.5 or max(w, h) < 3.0:
+                    tried[(a, b)] = False
+                    continue
+            u = union.get((a, b)) or instance_stats(xyz[idx], ground, config)
+            union[(a, b)] = u
+            # a refusal for the shape or what lies between stands until a piece changes; for
+            # the row it is asked again after each join (a joined vehicle joins the row)
+            if (check(u, config) is not None or is_end_view(u, config) or u.length < 3.0
+                    or between(a, b, u) > config.join_max_between * len(idx)):
+                tried[(a, b)] = False
+                continue
+            keep = [i for i, k in enumerate(whole) if k not in (a, b)]
+            row = _row_yaw(centres[keep], yaws[keep], np.array(u.center_xy))
+            if row is None or abs((u.yaw_deg - row + 90.0) % 180.0 - 90.0) > config.join_max_row_angle:
+                continue
+            joined = (a, b, idx, u)
+            break
+        if joined is None:
+            return [items[k] for k in range(len(items)) if alive[k] or st[k].n_points < config.n_min]
+        a, b, idx, u = joined
+        items[a] = (idx, max(items[a][1], items[b][1]), u)
+        st[a] = u
+        owner[items[b][0]] = a
+        for cache in (xy_of, trees, boxes):
+            cache.pop(a, None)
+        alive[b] = False
+        pairs = {k: v for k, v in pairs.items() if a not in k and b not in k}
+        tried = {k: v for k, v in tried.items() if a not in k and b not in k}
+        union = {k: v for k, v in union.items() if a not in k and b not in k}
+        for c in range(len(items)):
+            if c != a and alive[c] and (g := gap(min(a, c), max(a, c))) is not None:
+                pairs[(min(a, c), max(a, c))] = g

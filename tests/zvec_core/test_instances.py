@@ -378,3 +378,44 @@ def test_split_wide_parts_the_ends_of_two_vehicles_seen_side_by_side(rng):
     side = rng.random((6000, 2)) * [4.6, 1.7]
     keep = (np.abs(side[:, 0] - 2.3) > 0.8) | (rng.random(6000) < 0.3)
     assert len(_split_wide(side[keep], np.arange(int(keep.sum())), CFG)) == 1
+
+
+def _box_points(rng, x0, x1, y0, y1, n, z=(0.3, 1.5)):
+    return np.column_stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n), rng.uniform(*z, n)])
+
+
+def test_join_ends_joins_a_vehicle_seen_at_both_ends_and_nothing_else(rng):
+    """A middle-row vehicle seen from both aisles is two pieces with its unseen middle
+    between them, each passing the filter on its own (two false vehicles). They are joined;
+    two neighbours' ends side by side (across the row) are not, nor two ends with a wall
+    between them."""
+    from zvec_core.bev import leveling_rotation
+    from zvec_core.instances import _join_ends
+
+    clouds, kind = [], []
+    for y in (0.0, 12.0, 24.0):  # three rows of whole cars (4.5 m along y) every 2.2 m
+        for x in (0.0, 2.2, 8.8, 11.0):
+            clouds.append(_box_points(rng, x, x + 1.8, y, y + 4.5, 4000))
+            kind.append("whole")
+    # row 1, bay at x 4.4: one car, both ends seen, 1.5 m unseen between them
+    clouds += [_box_points(rng, 4.4, 6.2, 0.0, 1.4, 1500), _box_points(rng, 4.4, 6.2, 2.9, 4.5, 1500)]
+    kind += ["near", "far"]
+    # row 2: the near ends of the cars in bays 4.4 and 6.6, side by side, 0.4 m apart
+    clouds += [_box_points(rng, 4.4, 6.2, 12.0, 13.4, 1500), _box_points(rng, 6.6, 8.4, 12.0, 13.4, 1500)]
+    kind += ["end a", "end b"]
+    # row 3: two ends with a low wall between them (points at body height, 0.3–1.0 m)
+    clouds += [_box_points(rng, 4.4, 6.2, 24.0, 25.4, 1500), _box_points(rng, 4.4, 6.2, 26.9, 28.5, 1500),
+               _box_points(rng, 4.0, 6.6, 26.1, 26.3, 600, z=(0.3, 1.0))]
+    kind += ["wall a", "wall b", "wall"]
+    xyz = np.concatenate(clouds)
+    owner = np.repeat(np.arange(len(clouds)), [len(c) for c in clouds])
+    items = [(np.flatnonzero(owner == k), 1.0) for k in range(len(clouds)) if kind[k] != "wall"]
+    ground = Plane(normal=(0.0, 0.0, 1.0), d=0.0, inliers=0, rmse=0.0)
+    rot = leveling_rotation(ground.normal)[:2].T
+    items = [(idx, s, instance_stats(xyz[idx], ground, CFG)) for idx, s in items]
+    out = _join_ends(xyz, items, ground, rot, CFG)
+    groups = sorted(tuple(sorted({kind[k] for k in owner[idx]})) for idx, _, _ in out)
+    assert ("far", "near") in groups
+    assert ("end a",) in groups and ("end b",) in groups
+    assert ("wall a",) in groups and ("wall b",) in groups
+    assert len(out) == len(items) - 1

@@ -295,3 +295,52 @@ def test_a_stray_moves_to_the_instance_its_lower_body_joins_and_a_main_piece_nev
     assert (_reassign_strays(labels, body2) == labels).all()
     # nothing to do: one piece per instance
     assert (_reassign_strays(labels, labels > 0) == labels).all()
+
+
+def test_a_low_wall_seen_only_between_the_vehicles_in_front_of_it_goes_whole():
+    """The low wall between the halves of a middle double row, 1 m high: seen only in the
+    gaps between the vehicles whose noses are 0.1 m from it — stretches shorter than a
+    vehicle, which the thin-structure test leaves — and along its free end. Its line is
+    taken from the free end and the stretches go too; not one pixel of the vehicles."""
+    from zvec_core.config import ClassicalSegmenterConfig
+    from zvec_core.segment._classical import _long_thin, _wall_lines
+
+    res, cfg = 0.05, ClassicalSegmenterConfig()
+    height = np.full((200, 600), np.nan, np.float32)
+    height[100:103, 300:580] = 1.0  # the free stretch, 14 m
+    cars = np.zeros(height.shape, bool)
+    for x0 in range(20, 300, 44):  # 1.8 m cars every 2.2 m, noses 0.1 m from the wall
+        cars[10:98, x0:x0 + 36] = True
+        height[100:103, x0 + 36:x0 + 44] = 1.0  # the wall, seen in the 0.4 m gap beside each
+    height[cars] = 1.5
+    mask = np.nan_to_num(height, nan=-np.inf) >= cfg.min_height
+    walls = _long_thin(mask, res, cfg)
+    wall_px = (np.nan_to_num(height, nan=0) == 1.0)
+    assert walls[wall_px].mean() < 0.9  # the stretches between the cars stay there
+    lines = _wall_lines(mask, walls, np.nan_to_num(height, nan=-np.inf), res, cfg)
+    assert (walls | lines)[wall_px].all()
+    assert not (walls | lines)[cars].any()
+
+
+def test_middle_row_vehicles_seen_from_both_aisles_are_one_instance_each():
+    """Four rows: the middle double row's vehicles face a 1 m wall, each seen from its own
+    aisle at one end and over the wall, from the far aisle, at the other. Was (this
+    level): one vehicle's far end accepted as a vehicle of its own, one rejected as a
+    sliver. Now every middle-row vehicle is one accepted instance (IoU ≥ 0.5), every
+    accepted instance is one vehicle, none holds the wall."""
+    g = make_level(LevelConfig(seed=44, layout="four_rows", bays=6, fill=1.0, negatives=0,
+                               scanner_height=(1.7, 1.8), points=1_500_000, surface_density=50))
+    cleaned, inst = _segment(g)
+    label, cls = g.label[cleaned.index], g.cls[cleaned.index]
+    size = np.bincount(label[label >= 0], minlength=len(g.vehicles))
+    matched = set()
+    for i in (i for i in inst if i.accepted):
+        lab = label[i.indices]
+        ids, n = np.unique(lab[lab >= 0], return_counts=True)
+        best = int(ids[np.argmax(n)])
+        iou = n.max() / (size[best] + len(lab) - n.max())
+        assert iou >= 0.5, (i.stats, dict(zip(ids.tolist(), n.tolist())))
+        assert np.mean(cls[i.indices] == LEVEL_CLASSES["wall"]) < 0.05, i.stats
+        matched.add(best)
+    middle = {v["id"] for v in g.vehicles if v["row"].startswith("mid") and size[v["id"]] >= 300}
+    assert len(middle) == 12 and middle <= matched, sorted(middle - matched)

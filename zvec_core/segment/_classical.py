@@ -53,7 +53,8 @@ class ClassicalSegmenter:
         cfg, res = self.config, bev.resolution
         height = np.nan_to_num(bev.height, nan=-np.inf)
         elevated = height >= cfg.min_height
-        elevated &= ~_long_thin(elevated, res, cfg)  # walls, pipes along walls
+        walls = _long_thin(elevated, res, cfg)  # walls, pipes along walls
+        elevated &= ~(walls | _wall_lines(elevated, walls, height, res, cfg))
         pillars = _pillars(bev, res, cfg)  # columns from the floor up, beside a car
         elevated &= ~pillars
         r = int(round(cfg.close_radius / res))
@@ -262,6 +263,43 @@ def _long_thin(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
         (_, _), (w, h), angle = cv2.minAreaRect(pts)
         if (max(w, h) + 1) * res > cfg.merge_max_length:
             out[box] |= _straight_runs(sub, angle, int(round(cfg.merge_max_length / res)))
+    return out
+
+
+def _wall_lines(mask: np.ndarray, walls: np.ndarray, height: np.ndarray, res: float,
+                cfg: ClassicalSegmenterConfig) -> np.ndarray:
+    """Pixels of ``mask`` on the line of a wall found by :func:`_long_thin` (``walls``) but
+    not found there: the same line, as thick, and no higher than the wall's top (+10 cm).
+    The low wall between the halves of a middle double row is seen only in the gaps
+    between the vehicles in front of it — short stretches, each shorter than a vehicle,
+    each joined to the nose beside it by closing; the long free stretch at the row's end
+    gives its line. A vehicle's pixels above the wall's top stay. Only straight stretches
+    (at most 0.35 m either side of their line) longer than ``merge_max_length`` count."""
+    out = np.zeros(mask.shape, bool)
+    if not walls.any():
+        return out
+    labels, _ = ndi.label(walls, structure=np.ones((3, 3)))
+    rows, cols = np.nonzero(mask)
+    pix = np.stack([cols, rows], 1).astype(np.float64)
+    top_of = height[rows, cols]
+    for lab, box in enumerate(ndi.find_objects(labels), start=1):
+        if box is None:
+            continue
+        r, c = np.nonzero(labels[box] == lab)
+        if len(r) < 20:
+            continue
+        pts = np.stack([c + box[1].start, r + box[0].start], 1).astype(np.float64)
+        centre = pts.mean(0)
+        _, _, vt = np.linalg.svd(pts - centre, full_matrices=False)
+        along = (pts - centre) @ vt[0]
+        if (along.max() - along.min()) * res < cfg.merge_max_length:
+            continue
+        half = np.percentile(np.abs((pts - centre) @ vt[1]), 97) + 1.0
+        if half * res > 0.35:  # an L of two walls, or not a line
+            continue
+        top = float(np.median(height[pts[:, 1].astype(int), pts[:, 0].astype(int)]))
+        on = (np.abs((pix - centre) @ vt[1]) <= half) & (top_of <= top + 0.1)
+        out[rows[on], cols[on]] = True
     return out
 
 
