@@ -206,8 +206,10 @@ class FilterConfig(_Stage):
         2.7, gt=0, description="m; widest allowed footprint (ours): a 2.1 m van with its mirrors is "
         "2.5 m; two cars side by side are ≥ 3.3 m")
     end_pair_max_depth: float = Field(
-        2.0, gt=0, description="m; a piece at least two vehicle widths long and shallower than this may be the ends of "
-        "two vehicles side by side (long vans nose out, seen from the aisle): it is parted at an empty gap")
+        2.5, gt=0, description="m; a piece at least two vehicle widths long and shallower than this may be the ends of "
+        "two vehicles side by side (long vans nose out, seen from the aisle): it is parted at an empty gap "
+        "(2.0 → 2.5 m on the four-row development levels with 0.15–0.2 m gaps: 139 → 141 of 149 found, "
+        "false instances 9 → 8, the other development sets unchanged)")
     end_pair_gap: float = Field(
         0.10, ge=0, le=1, description="the gap that parts such a piece: its emptiest 5 cm slice holds at most this share "
         "of the median slice's points (pieces wider than w_max: 0.15; on the --tight development set 0.02 / 0.10 / 0.15 "
