@@ -1,7 +1,7 @@
 """Why segmentation misses: each true vehicle and each accepted instance of the second
 generator's scenes, classified (issue 15's failure modes).
 
-    .venv/bin/python -m benchmarks.segdiag [--split tune] [--per-family 1] [--bays 8]
+    .venv/bin/python -m benchmarks.segdiag [--split tune] [--per-family 1] [--bays 8] [--tight] [--four-rows]
 
 Per true vehicle (≥ 100 points in the cleaned cloud): ``ok`` (matched at IoU ≥ 0.5);
 ``split`` (its points spread over ≥ 2 instances, none with half of them); ``merged`` (an
@@ -109,15 +109,22 @@ def main() -> None:
     ap.add_argument("--tight", action="store_true",
                     help="the tune scenes with other seeds and the issue's tight gaps (neighbours "
                     "0.15–0.2 m apart, noses 0–0.05 m from the wall): a development set")
+    ap.add_argument("--four-rows", action="store_true",
+                    help="the tune scenes with other seeds in the four-row layout (a middle double row "
+                    "either side of a 1 m wall); with --tight, and its gaps too: development sets")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="classical segmenter settings to try, e.g. close_radius=0.1")
     args = ap.parse_args()
     why, kinds = Counter(), Counter()
     for scene in split_scenes(args.split, args.per_family, bays=args.bays):
         config = scene.config
+        seed = config.seed + (40_000 if args.tight and args.four_rows else 30_000 if args.four_rows
+                              else 20_000 if args.tight else 0)
+        config = config.model_copy(update={"seed": seed})
         if args.tight:
-            config = config.model_copy(update={"seed": config.seed + 20_000, "side_gap": (0.15, 0.2),
-                                               "wall_gap": (0.0, 0.05)})
+            config = config.model_copy(update={"side_gap": (0.15, 0.2), "wall_gap": (0.0, 0.05)})
+        if args.four_rows:
+            config = config.model_copy(update={"layout": "four_rows"})
         g = make_level(config)
         vehicles, extras = diagnose(g, {k: float(v) for k, v in (a.split("=") for a in args.set)})
         c = Counter(v["why"] for v in vehicles)
