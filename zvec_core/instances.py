@@ -376,15 +376,18 @@ def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceSta
     A vehicle in a middle row is seen from its own aisle at one end and, over the low wall
     between the rows, from the far aisle at the other; its roof above the scanner and its
     sides behind its neighbours are not seen, so the two ends are two pieces, each
-    vehicle-shaped enough to pass the filter. Two pieces are joined when the gap between
-    them is at most ``join_max_gap``, their union passes the filter, it lies along the
-    vehicles around it (its long axis within ``join_max_row_angle`` of the long axis most
-    whole vehicles within 10 m share — two neighbours' ends side by side lie across the
-    row) and the space between them is empty at body height (a vehicle's unseen middle
-    holds no other returns; the low wall between two vehicles' ends does). Nearest pair
-    first, again until none joins. ``items``: (point indices, score, stats) per piece;
-    ``bev`` (the raster of ``xyz``) finds the points near a union without a pass over the
-    whole cloud."""
+    vehicle-shaped enough to pass the filter. Two pieces (each of ``n_min`` points or more)
+    are joined when the gap between them is at most ``join_max_gap``, their union passes
+    the filter as a full view at least 3 m long (the shortest cars are 3.4 m), it lies
+    along the vehicles around it (its long axis within ``join_max_row_angle`` of the long
+    axis most whole vehicles within 10 m share — pieces passing the filter, ≥ 3.8 m long
+    and 1.8 times as long as wide; two neighbours' ends side by side lie across the row)
+    and the space between them is empty at body height: at most ``join_max_between`` of
+    their points' count at 0.3–1.0 m (a vehicle's unseen middle holds no other returns;
+    the low wall between two vehicles' ends does). Nearest pair first, again until none
+    joins. ``items``: (point indices, score, stats) per piece, returned the same way (a
+    joined piece's stats are its union's); ``bev`` (the raster of ``xyz``) finds the
+    points near a union without a pass over the whole cloud."""
     from scipy.spatial import cKDTree
 
     items = list(items)
@@ -475,7 +478,7 @@ def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceSta
                 continue
             joined = (a, b, idx, u)
             break
-        if joined is None:
+        if joined is None:  # all but the pieces joined into another (small ones never take part)
             return [items[k] for k in range(len(items)) if alive[k] or st[k].n_points < config.n_min]
         a, b, idx, u = joined
         items[a] = (idx, max(items[a][1], items[b][1]), u)
