@@ -374,6 +374,11 @@ def test_split_wide_parts_the_ends_of_two_vehicles_seen_side_by_side(rng):
     assert _cars_of(_split_wide(xy, np.arange(len(xy)), CFG), car) == [(0,), (1,)]
     xy, car = _cars_side_by_side(rng, [0.3], n=2000, width=2.0, length=1.2, fill=[80])
     assert _cars_of(_split_wide(xy, np.arange(len(xy)), CFG), car) == [(0, 1)]
+    # two vans' ends 2.2 m deep (seen from the aisle at their noses and their first metres
+    # of roof): parted too (they were not while the deepest pair parted was 2.0 m)
+    xy, car = _cars_side_by_side(rng, [0.3], n=3000, width=2.0, length=2.2)
+    assert _cars_of(_split_wide(xy, np.arange(len(xy)), CFG), car) == [(0,), (1,)]
+    assert _cars_of(_split_wide(xy, np.arange(len(xy)), FilterConfig(end_pair_max_depth=2.0)), car) == [(0, 1)]
     # one car's side (4.6 m) and half its roof (1.7 m), thinner where the windows are
     side = rng.random((6000, 2)) * [4.6, 1.7]
     keep = (np.abs(side[:, 0] - 2.3) > 0.8) | (rng.random(6000) < 0.3)
