@@ -63,7 +63,6 @@ def test_slivers_walls_and_small_things_are_rejected_for_their_width(rng):
 def test_two_cars_joined_through_their_mirrors_come_apart():
     """Two neighbours 0.15 m apart whose mirrors touch are one blob in the BEV: the
     instance, wider than any vehicle, is cut at the emptiest slice between them."""
-    from zvec_core.bev import BEVImage  # noqa: F401  (the split works on the lifted points)
     from zvec_core.instances import _split_wide
 
     rng = np.random.default_rng(3)
