@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel
 
-from .bev import BEVImage, gather_csr
+from .bev import BEVImage, gather_csr, leveling_rotation
 from .config import FilterConfig
 from .preprocess import Plane
 from .segment import InstanceMask
@@ -138,8 +138,6 @@ def footprint(xy: np.ndarray) -> tuple[float, float, tuple[float, float], float]
 
 def instance_stats(xyz: np.ndarray, ground: Plane, config: FilterConfig) -> InstanceStats:
     """Eq. 2's quantities for one instance's points (local frame)."""
-    from .bev import leveling_rotation
-
     h = ground.height(xyz)
     xy = xyz @ leveling_rotation(ground.normal)[:2].T
     length, width, centre, yaw = footprint(xy)
@@ -205,8 +203,6 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     lifted = [(bev.points_of(m.mask), m.score) for m in masks]
     # one instance too wide or too long for a vehicle is tried as two, at the emptiest gap
     # (two neighbours joined through their mirrors, nose to nose across a wheel stop)
-    from .bev import leveling_rotation
-
     rot = leveling_rotation(ground.normal)[:2].T
     split = []
     for idx, score in lifted:
