@@ -296,6 +296,77 @@ def test_a_stray_moves_to_the_instance_its_lower_body_joins_and_a_main_piece_nev
     assert (_reassign_strays(labels, labels > 0) == labels).all()
 
 
+def test_a_lower_body_two_instances_cut_becomes_one_instance_and_two_touching_neighbours_stay_two():
+    from zvec_core.segment._classical import _unite_bodies
+
+    res = 0.05
+    labels = np.zeros((60, 120), np.int32)
+    labels[10:50, 5:40] = 1   # car A …
+    labels[40:56, 40:60] = 1  # … and the left half of car B's end, across the gap
+    labels[40:56, 60:80] = 2  # the right half of B's end …
+    labels[10:50, 85:115] = 2  # … and car C
+    body = np.zeros(labels.shape, bool)
+    body[46:50, 5:40] = body[10:50, 36:40] = True  # A's end and the side seen beside it
+    body[52:56, 42:78] = True  # B's bumper, one piece cut in two by the labels
+    body[46:50, 85:115] = body[10:50, 85:89] = True  # C's end and side
+    returns = labels > 0
+    returns[:, 40:42] = returns[:, 80:85] = False  # the gaps beside B: closing's fill, no returns
+    out = _unite_bodies(labels, body, returns, res)
+    b = out[52, 50]
+    assert b not in (out[48, 10], out[48, 100]) and out[48, 10] != out[48, 100]
+    assert (out[52:56, 42:78] == b).all()  # B's whole bumper …
+    assert (out[40:52, 42:78] == b).all()  # … and what grows from it through its returns
+    assert (out[40:50, 40] == out[48, 10]).all()  # the gap's fill: the nearest lower body
+    assert (out[10:50, 5:40] == out[48, 10]).all() and (out[10:50, 85:115] == out[48, 100]).all()
+    assert (out == 0).sum() == (labels == 0).sum() and set(np.unique(out)) == {0, 1, 2, 3}
+    # two neighbours whose lower bodies touch, each with most of its own in the piece: as they are
+    two = np.zeros((40, 100), np.int32)
+    two[5:35, 5:50], two[5:35, 50:95] = 1, 2
+    touching = np.zeros(two.shape, bool)
+    touching[28:32, 8:92] = True
+    assert (_unite_bodies(two, touching, two > 0, res) == two).all()
+    # a piece larger than one vehicle (3.9 m × 3 m) is not made one
+    big = np.zeros(two.shape, bool)
+    big[5:35, 8:12] = big[5:35, 88:92] = big[28:32, 8:92] = True
+    big[5:8, 20:40] = True  # a part of instance 1 that is not in the piece
+    big[5:8, 60:80] = True
+    two_minor = two.copy()
+    assert (_unite_bodies(two_minor, big, two > 0, res) == two).all()
+    # a vehicle's far end that a fragment shares with the vehicle's own instance: as it is
+    # (the piece is minor only in the vehicle's instance, which holds no other shared piece)
+    far = np.zeros((60, 60), np.int32)
+    far[5:45, 10:50] = 1
+    far[45:55, 10:30] = 2  # the fragment
+    end = np.zeros(far.shape, bool)
+    end[10:40, 12:48] = True  # the vehicle's seen end
+    end[42:48, 12:28] = True  # its far end, cut by the fragment's edge
+    assert (_unite_bodies(far, end, far > 0, res) == far).all()
+    # nothing shared: nothing to do
+    assert (_unite_bodies(labels, labels > 0, returns, res) == labels).all()
+
+
+def test_cars_seen_only_at_their_ends_by_a_low_scanner_are_one_instance_each():
+    """A scanner at 1.3–1.5 m sees these cars at their aisle ends and through the gaps beside
+    them, never their roofs. Was (this level): one car's lower body cut between two
+    instances, each also holding part of a neighbour; 9 of 10 found. Now every car is one
+    accepted instance (IoU ≥ 0.5) and every accepted instance is one car."""
+    g = make_level(LevelConfig(seed=100, layout="two_rows", bays=5, fill=1.0, negatives=0,
+                               scanner_height=(1.3, 1.5), points=1_000_000, surface_density=50))
+    cleaned, inst = _segment(g)
+    label = g.label[cleaned.index]
+    size = np.bincount(label[label >= 0], minlength=len(g.vehicles))
+    matched = set()
+    for i in (i for i in inst if i.accepted):
+        lab = label[i.indices]
+        ids, n = np.unique(lab[lab >= 0], return_counts=True)
+        best = int(ids[np.argmax(n)])
+        assert n.max() / (size[best] + len(lab) - n.max()) >= 0.5, (i.stats, dict(zip(ids.tolist(), n.tolist())))
+        assert best not in matched
+        matched.add(best)
+    seen = {v["id"] for v in g.vehicles if size[v["id"]] >= 300}
+    assert len(seen) == 10 and matched == seen, sorted(seen - matched)
+
+
 def test_a_low_wall_seen_only_between_the_vehicles_in_front_of_it_goes_whole():
     """The low wall between the halves of a middle double row, 1 m high: seen only in the
     gaps between the vehicles whose noses are 0.1 m from it — stretches shorter than a

@@ -96,18 +96,23 @@ def refine_labels(pieces: np.ndarray, bev: BEVImage, cfg: ClassicalSegmenterConf
     """What every backend does to its instance labels (H, W; 0 = none): pieces of one vehicle
     merged (:func:`_merge`: the watershed's cuts, a SAM 3 mask split at a tile seam or at a
     roofless waist), strays given to the neighbour their own returns join
-    (:func:`_reassign_strays`), pillars taken out (closing and hull filling, or a mask, must
+    (:func:`_reassign_strays`), a lower body that two instances cut made one instance
+    (:func:`_unite_bodies`), pillars taken out (closing and hull filling, or a mask, must
     not give a pillar to a car). ``pillars`` and ``elevated`` when the caller has them."""
     res = bev.resolution
     if pillars is None:
         pillars = _pillars(bev, res, cfg)
     labels = _merge(pieces, res, cfg)
-    if cfg.reassign_strays:
+    if cfg.reassign_strays or cfg.unite_bodies:
         if bev.body_count is not None:
             body = bev.body_count > 0
         else:
             body = elevated if elevated is not None else np.nan_to_num(bev.height, nan=-np.inf) >= cfg.min_height
-        labels = _reassign_strays(labels, body & ~pillars)
+        body = body & ~pillars
+        if cfg.reassign_strays:
+            labels = _reassign_strays(labels, body)
+        if cfg.unite_bodies:
+            labels = _unite_bodies(labels, body, bev.count > 0, res)
     labels[pillars] = 0
     return labels
 
@@ -165,6 +170,95 @@ def _reassign_strays(labels: np.ndarray, body: np.ndarray) -> np.ndarray:
         sub = out[box]
         sub[take] = dest[box][iy[take], ix[take]]
     return out
+
+
+def _unite_bodies(labels: np.ndarray, body: np.ndarray, returns: np.ndarray, res: float, share: float = 0.25,
+                  min_pixels: int = 15, own_share: float = 0.5, min_piece: int = 120,
+                  max_size: tuple[float, float] = (2.6, 6.5)) -> np.ndarray:
+    """Give each lower body that two instances cut an instance of its own.
+
+    A car seen only at its end and through the gaps beside it (a low scanner never sees the
+    roof) is a U of returns; the watershed's pieces of neighbouring U's can cross the car
+    rather than the gap, leaving an instance of one car's right half and its neighbour's
+    left half. The lower body (``body``: pixels with returns at
+    :data:`~zvec_core.bev.BODY_BAND` heights, not closed) of each car is one connected piece,
+    joined to its neighbour's only where they touch. A piece is *cut* when two instances
+    each hold ≥ ``share`` of it (and ≥ ``min_pixels``) and, for one of them at least, it is
+    under ``own_share`` of that instance's lower body (the instance is mostly something
+    else). On the development sets (tune's ranges with scanners at 1.3–1.5 m, two and four
+    rows, and the 0.15–0.2 m gaps), 36 of the 40 pieces two instances shared held one
+    vehicle; each of the other 4 (two neighbours split where they touch) held ≥ 60 % of
+    both its instances' lower bodies. A cut piece no larger than one vehicle (its rectangle
+    within ``max_size`` m) becomes a new instance; the instances it was cut from keep their
+    largest uncut lower body; every other pixel of theirs grows from the nearest of these
+    through pixels with ``returns`` (a car's upper part is joined to its own lower body, not
+    across the empty gap to its neighbour's), and what that leaves (closing's fill) goes to
+    the nearest grown pixel. Labels stay 1…K."""
+    comps, n = ndi.label(body & (labels > 0), structure=np.ones((3, 3)))
+    if n < 1:
+        return labels
+    m = int(labels.max()) + 1
+    sel = comps > 0
+    pair = comps[sel].astype(np.int64) * m + labels[sel]
+    keys, counts = np.unique(pair, return_counts=True)
+    comp_of, lab_of = keys // m, keys % m
+    size = np.bincount(comp_of, weights=counts, minlength=n + 1)
+    holds = (counts >= share * size[comp_of]) & (counts >= min_pixels)
+    # a piece that each of its holders has most of its own lower body in is two neighbours
+    # split where they touch (on the development sets 4 of 4 such pieces held two vehicles)
+    body_of = np.bincount(lab_of, weights=counts, minlength=m)
+    minor = holds & (counts < own_share * body_of[lab_of])
+    shared = (np.bincount(comp_of[holds], minlength=n + 1) >= 2) & (np.bincount(comp_of[minor], minlength=n + 1) >= 1)
+    # … and mixed: the piece is minor in two instances, or an instance it is minor in holds
+    # parts of two such pieces (a vehicle's far end that a fragment shares with the
+    # vehicle's own instance is left as it is: the filter rejects the fragment)
+    cand = holds & shared[comp_of]
+    pieces_of = np.bincount(lab_of[cand], minlength=m)
+    mixed = minor & cand & (pieces_of[lab_of] >= 2)
+    cut = np.flatnonzero(shared & ((np.bincount(comp_of[minor & cand], minlength=n + 1) >= 2)
+                                   | (np.bincount(comp_of[mixed], minlength=n + 1) >= 1)))
+    if len(cut) == 0:
+        return labels
+    boxes = ndi.find_objects(comps)
+    new = []
+    for c in cut:
+        yx = np.argwhere(comps[boxes[c - 1]] == c).astype(np.float32)
+        (_, _), (w, h), _ = cv2.minAreaRect(yx)
+        if min(w, h) * res <= max_size[0] and max(w, h) * res <= max_size[1]:
+            new.append(c)
+    if not new:
+        return labels
+    touched = np.unique(lab_of[np.isin(comp_of, new)])
+    region = np.isin(labels, touched)
+    # what each instance it was cut from keeps: its largest lower body that is not cut
+    seeds = np.zeros(labels.shape, np.int64)
+    is_cut = np.zeros(n + 1, bool)
+    is_cut[new] = True
+    stays = ~is_cut[comp_of] & np.isin(lab_of, touched)
+    o = np.lexsort((counts[stays], lab_of[stays]))
+    main = np.zeros(m, np.int64)
+    main[lab_of[stays][o]] = comp_of[stays][o]
+    kept_body = region & (comps > 0) & (main[labels] == comps)
+    seeds[kept_body] = labels[kept_body]
+    fresh = region & is_cut[comps]
+    ids = np.zeros(n + 1, np.int64)
+    ids[new] = m + np.arange(len(new))
+    seeds[fresh] = ids[comps[fresh]]
+    if not (seeds > 0).any():
+        return labels
+    box = ndi.find_objects(region.astype(np.int32))[0]
+    sub_seeds = seeds[box]
+    grown = watershed(np.zeros(sub_seeds.shape), sub_seeds.astype(np.int32),
+                      mask=region[box] & (returns[box] | (sub_seeds > 0)))
+    _, (iy, ix) = ndi.distance_transform_edt(grown == 0, return_indices=True)
+    out = labels.copy()
+    sub = out[box]
+    r = region[box]
+    sub[r] = grown[iy[r], ix[r]]
+    used = np.unique(out[out > 0])
+    lut = np.zeros(int(out.max()) + 1, np.int32)
+    lut[used] = np.arange(1, len(used) + 1)
+    return lut[out]
 
 
 def _gap_strips(elevated: np.ndarray, closed: np.ndarray, res: float,
