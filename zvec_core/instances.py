@@ -364,6 +364,13 @@ def _row_yaw(centres: np.ndarray, yaws: np.ndarray, at: np.ndarray, radius: floa
     return float(np.degrees(np.arctan2(np.sin(a).mean(), np.cos(a).mean())) / 2.0)
 
 
+# the shortest union of two pieces that _join_ends makes one vehicle (the shortest cars are
+# 3.4 m; a ring seen from both aisles came in three pieces, two of them spanning 2.9 m of a
+# 5.5 m vehicle). On the development sets 3.0 / 2.5 / 2.0 m: found 673 / 676 / 676 of 704,
+# false instances 17 / 16 / 17 (at 2.0 two neighbours were joined)
+_JOIN_MIN_LENGTH = 2.5
+
+
 def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceStats]], ground: Plane,
                rot: np.ndarray, config: FilterConfig, bev: BEVImage | None = None,
                ) -> list[tuple[np.ndarray, float, InstanceStats]]:
@@ -374,7 +381,7 @@ def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceSta
     sides behind its neighbours are not seen, so the two ends are two pieces, each
     vehicle-shaped enough to pass the filter. Two pieces (each of ``n_min`` points or more)
     are joined when the gap between them is at most ``join_max_gap``, their union passes
-    the filter as a full view at least 3 m long (the shortest cars are 3.4 m), it lies
+    the filter as a full view at least ``_JOIN_MIN_LENGTH`` long, it lies
     along the vehicles around it (its long axis within ``join_max_row_angle`` of the long
     axis most whole vehicles within 10 m share — pieces passing the filter, ≥ 3.8 m long
     and 1.8 times as long as wide; two neighbours' ends side by side lie across the row)
@@ -457,19 +464,25 @@ def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceSta
             idx = np.concatenate([items[a][0], items[b][0]])
             if (a, b) not in union:  # a rough rectangle first: most pairs are far too big
                 (_, _), (w, h), _ = cv2.minAreaRect(np.concatenate([piece(a)[0], piece(b)[0]]).astype(np.float32))
-                if max(w, h) > config.l_max + 0.5 or min(w, h) > config.w_max + 0.5 or max(w, h) < 3.0:
+                if (max(w, h) > config.l_max + 0.5 or min(w, h) > config.w_max + 0.5
+                        or max(w, h) < _JOIN_MIN_LENGTH):
                     tried[(a, b)] = False
                     continue
             u = union.get((a, b)) or instance_stats(xyz[idx], ground, config)
             union[(a, b)] = u
             # a refusal for the shape or what lies between stands until a piece changes; for
             # the row it is asked again after each join (a joined vehicle joins the row)
-            if (check(u, config) is not None or is_end_view(u, config) or u.length < 3.0
+            if (check(u, config) is not None or is_end_view(u, config) or u.length < _JOIN_MIN_LENGTH
                     or between(a, b, u) > config.join_max_between * len(idx)):
                 tried[(a, b)] = False
                 continue
             keep = [i for i, k in enumerate(whole) if k not in (a, b)]
+            # the vehicles within 10 m, else within 25 m: where a low scanner saw few vehicles
+            # whole, the other rows of the level share the axis (a ring seen from both aisles
+            # was three pieces; on the development sets 3 false instances fewer, 2 more found)
             row = _row_yaw(centres[keep], yaws[keep], np.array(u.center_xy))
+            if row is None:
+                row = _row_yaw(centres[keep], yaws[keep], np.array(u.center_xy), radius=25.0)
             if row is None or abs((u.yaw_deg - row + 90.0) % 180.0 - 90.0) > config.join_max_row_angle:
                 continue
             joined = (a, b, idx, u)

@@ -424,3 +424,36 @@ def test_join_ends_joins_a_vehicle_seen_at_both_ends_and_nothing_else(rng):
     assert ("end a",) in groups and ("end b",) in groups
     assert ("wall a",) in groups and ("wall b",) in groups
     assert len(out) == len(items) - 1
+
+
+def test_join_ends_takes_the_row_from_farther_vehicles_and_joins_pieces_spanning_2_5_m(rng):
+    """A low scanner saw no vehicle whole near this ring: its row's axis comes from the rows
+    15–22 m away. Two pieces spanning 2.9 m of it (its seen end and the stretch of its sides
+    behind) are joined (they were not: no whole vehicle within 10 m, and under 3 m); two
+    pieces spanning 2.3 m are not, nor two neighbours' ends side by side across the row."""
+    from zvec_core.bev import leveling_rotation
+    from zvec_core.instances import _join_ends
+
+    clouds, kind = [], []
+    for y in (18.0, 26.0):  # whole cars (4.5 m along y) in two rows far off
+        for x in (0.0, 2.2, 4.4):
+            clouds.append(_box_points(rng, x, x + 1.8, y, y + 4.5, 4000))
+            kind.append("whole")
+    clouds += [_box_points(rng, 0.0, 1.8, 0.0, 1.4, 1500), _box_points(rng, 0.0, 1.8, 1.5, 2.9, 800)]
+    kind += ["ring end", "ring sides"]
+    clouds += [_box_points(rng, 4.4, 6.2, 0.0, 1.1, 1500), _box_points(rng, 4.4, 6.2, 1.2, 2.3, 800)]
+    kind += ["short a", "short b"]
+    clouds += [_box_points(rng, 8.8, 10.6, 0.0, 1.4, 1500), _box_points(rng, 11.0, 12.8, 0.0, 1.4, 1500)]
+    kind += ["end a", "end b"]
+    xyz = np.concatenate(clouds)
+    owner = np.repeat(np.arange(len(clouds)), [len(c) for c in clouds])
+    ground = Plane(normal=(0.0, 0.0, 1.0), d=0.0, inliers=0, rmse=0.0)
+    rot = leveling_rotation(ground.normal)[:2].T
+    items = [(np.flatnonzero(owner == k), 1.0) for k in range(len(clouds))]
+    items = [(idx, sc, instance_stats(xyz[idx], ground, CFG)) for idx, sc in items]
+    out = _join_ends(xyz, items, ground, rot, CFG)
+    groups = sorted(tuple(sorted({kind[k] for k in owner[idx]})) for idx, _, _ in out)
+    assert ("ring end", "ring sides") in groups
+    for alone in ("short a", "short b", "end a", "end b"):
+        assert (alone,) in groups
+    assert len(out) == len(items) - 1
