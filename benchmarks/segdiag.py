@@ -2,6 +2,7 @@
 generator's scenes, classified (issue 15's failure modes).
 
     .venv/bin/python -m benchmarks.segdiag [--split tune] [--per-family 1] [--bays 8] [--tight] [--four-rows]
+                                           [--low-scanner]
 
 Per true vehicle (≥ 100 points in the cleaned cloud): ``ok`` (matched at IoU ≥ 0.5);
 ``split`` (its points spread over ≥ 2 instances, none with half of them); ``merged`` (an
@@ -112,15 +113,21 @@ def main() -> None:
     ap.add_argument("--four-rows", action="store_true",
                     help="the tune scenes with other seeds in the four-row layout (a middle double row "
                     "either side of a 1 m wall); with --tight, and its gaps too: development sets")
+    ap.add_argument("--low-scanner", action="store_true",
+                    help="the tune scenes with other seeds and a scanner carried at 1.3–1.5 m (it never "
+                    "sees a roof: cars are rings and U's); with --four-rows, in that layout: development sets")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="classical segmenter settings to try, e.g. close_radius=0.1")
     args = ap.parse_args()
     why, kinds = Counter(), Counter()
     for scene in split_scenes(args.split, args.per_family, bays=args.bays):
         config = scene.config
-        seed = config.seed + (40_000 if args.tight and args.four_rows else 30_000 if args.four_rows
+        seed = config.seed + (60_000 if args.low_scanner and args.four_rows else 50_000 if args.low_scanner
+                              else 40_000 if args.tight and args.four_rows else 30_000 if args.four_rows
                               else 20_000 if args.tight else 0)
         config = config.model_copy(update={"seed": seed})
+        if args.low_scanner:
+            config = config.model_copy(update={"scanner_height": (1.3, 1.5)})
         if args.tight:
             config = config.model_copy(update={"side_gap": (0.15, 0.2), "wall_gap": (0.0, 0.05)})
         if args.four_rows:
