@@ -144,8 +144,8 @@ class ClassicalSegmenterConfig(_Stage):
         "through the gap, which closing gave to the car beside it)")
     unite_bodies: bool = Field(
         True, description="a car's lower body (its returns at 0.3–0.85 m, one connected piece) that two "
-        "instances share becomes an instance of its own (the segmenter's cut crossed a car, not the gap "
-        "beside it); pieces larger than one vehicle are left as they are")
+        "instances cut, each mostly something else, becomes an instance of its own (the segmenter's cut "
+        "crossed a car, not the gap beside it); pieces larger than one vehicle are left as they are")
     pillar_height: float = Field(
         1.85, ge=0, description="m; a pixel whose points reach this high and whose mean height is "
         "low (a column from the floor up) may be a pillar's")

@@ -383,8 +383,9 @@ def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceSta
     are joined when the gap between them is at most ``join_max_gap``, their union passes
     the filter as a full view at least ``_JOIN_MIN_LENGTH`` long, it lies
     along the vehicles around it (its long axis within ``join_max_row_angle`` of the long
-    axis most whole vehicles within 10 m share — pieces passing the filter, ≥ 3.8 m long
-    and 1.8 times as long as wide; two neighbours' ends side by side lie across the row)
+    axis most whole vehicles within 10 m share, else within 25 m — pieces passing the
+    filter, ≥ 3.8 m long and 1.8 times as long as wide; two neighbours' ends side by side
+    lie across the row)
     and the space between them is empty at body height: at most ``join_max_between`` of
     their points' count at 0.3–1.0 m (a vehicle's unseen middle holds no other returns;
     the low wall between two vehicles' ends does). Nearest pair first, again until none

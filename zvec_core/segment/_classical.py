@@ -173,7 +173,7 @@ def _reassign_strays(labels: np.ndarray, body: np.ndarray) -> np.ndarray:
 
 
 def _unite_bodies(labels: np.ndarray, body: np.ndarray, returns: np.ndarray, res: float, share: float = 0.25,
-                  min_pixels: int = 15, own_share: float = 0.5, min_piece: int = 120,
+                  min_pixels: int = 15, own_share: float = 0.5,
                   max_size: tuple[float, float] = (2.6, 6.5)) -> np.ndarray:
     """Give each lower body that two instances cut an instance of its own.
 
@@ -183,12 +183,16 @@ def _unite_bodies(labels: np.ndarray, body: np.ndarray, returns: np.ndarray, res
     left half. The lower body (``body``: pixels with returns at
     :data:`~zvec_core.bev.BODY_BAND` heights, not closed) of each car is one connected piece,
     joined to its neighbour's only where they touch. A piece is *cut* when two instances
-    each hold ≥ ``share`` of it (and ≥ ``min_pixels``) and, for one of them at least, it is
-    under ``own_share`` of that instance's lower body (the instance is mostly something
-    else). On the development sets (tune's ranges with scanners at 1.3–1.5 m, two and four
-    rows, and the 0.15–0.2 m gaps), 36 of the 40 pieces two instances shared held one
-    vehicle; each of the other 4 (two neighbours split where they touch) held ≥ 60 % of
-    both its instances' lower bodies. A cut piece no larger than one vehicle (its rectangle
+    each hold ≥ ``share`` of it (and ≥ ``min_pixels``), it is under ``own_share`` of the
+    lower body of one of them at least (an instance that is mostly something else), and
+    that instance is mixed: the piece is minor in two instances, or the instance holds
+    parts of two such pieces. On the development sets (tune's ranges with scanners at
+    1.3–1.5 m, two and four rows, and the 0.15–0.2 m gaps), 36 of the 40 pieces two
+    instances shared held one vehicle; each of the other 4 (two neighbours split where they
+    touch) held ≥ 60 % of both its instances' lower bodies. Acting on every piece minor in
+    one instance found more there but made a false vehicle of a middle-row vehicle's far
+    end, which a small fragment shared with the vehicle's own instance (that fragment the
+    filter rejects). A cut piece no larger than one vehicle (its rectangle
     within ``max_size`` m) becomes a new instance; the instances it was cut from keep their
     largest uncut lower body; every other pixel of theirs grows from the nearest of these
     through pixels with ``returns`` (a car's upper part is joined to its own lower body, not
@@ -208,10 +212,9 @@ def _unite_bodies(labels: np.ndarray, body: np.ndarray, returns: np.ndarray, res
     # split where they touch (on the development sets 4 of 4 such pieces held two vehicles)
     body_of = np.bincount(lab_of, weights=counts, minlength=m)
     minor = holds & (counts < own_share * body_of[lab_of])
-    shared = (np.bincount(comp_of[holds], minlength=n + 1) >= 2) & (np.bincount(comp_of[minor], minlength=n + 1) >= 1)
-    # … and mixed: the piece is minor in two instances, or an instance it is minor in holds
-    # parts of two such pieces (a vehicle's far end that a fragment shares with the
-    # vehicle's own instance is left as it is: the filter rejects the fragment)
+    shared = ((np.bincount(comp_of[holds], minlength=n + 1) >= 2)
+              & (np.bincount(comp_of[minor], minlength=n + 1) >= 1))
+    # … and mixed: minor in two instances, or in one that holds parts of two such pieces
     cand = holds & shared[comp_of]
     pieces_of = np.bincount(lab_of[cand], minlength=m)
     mixed = minor & cand & (pieces_of[lab_of] >= 2)
