@@ -227,6 +227,9 @@ class FilterConfig(_Stage):
     join_max_between: float = Field(
         0.10, ge=0, description="the space between joined pieces may hold at most this share of their "
         "points at body height (an unseen middle is empty; a wall between two vehicles is not)")
+    row_gap: float = Field(
+        0.1, ge=0, description="m; a piece whose lower body (returns at 0.3–0.85 m) leaves an empty gap "
+        "this wide across the row is two neighbours and is parted there (0 = never)")
     end_view_min_depth: float = Field(
         0.9, ge=0, description="m; a vehicle seen at one end only (as wide as a vehicle, shallower "
         "than w_min) is kept from this depth on — its end face with the bonnet or rear window "

@@ -208,6 +208,8 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     for idx, score in lifted:
         split += [(part, score, instance_stats(xyz[part], ground, config))
                   for part in _split_wide(xyz[idx] @ rot, idx, config)]
+    if config.row_gap > 0:
+        split = _part_across_row(xyz, split, ground, rot, config)
     if config.join_max_gap > 0:
         split = _join_ends(xyz, split, ground, rot, config, bev)
     split.sort(key=lambda t: -len(t[0]))
@@ -346,6 +348,88 @@ def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: in
             + _split_wide(xy[~left], idx[~left], config, depth - 1))
 
 
+def _is_whole(stats: InstanceStats, config: FilterConfig) -> bool:
+    """A piece confidently one whole vehicle (its long axis is the row's): passing the
+    filter, ≥ 3.8 m long and 1.8 times as long as wide."""
+    return stats.length >= 3.8 and stats.length >= 1.8 * stats.width and check(stats, config) is None
+
+
+def _row_axis(centres: np.ndarray, yaws: np.ndarray, at: np.ndarray) -> float | None:
+    """:func:`_row_yaw` of the whole vehicles within 10 m, else within 25 m: where a low
+    scanner saw few vehicles whole, the other rows of the level share the axis (a ring seen
+    from both aisles was three pieces; on the development sets 3 false instances fewer and
+    2 vehicles more found than with 10 m alone)."""
+    row = _row_yaw(centres, yaws, at)
+    return _row_yaw(centres, yaws, at, radius=25.0) if row is None else row
+
+
+def _part_across_row(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceStats]], ground: Plane,
+                     rot: np.ndarray, config: FilterConfig) -> list[tuple[np.ndarray, float, InstanceStats]]:
+    """Part a piece that holds two neighbours where their lower bodies leave a gap.
+
+    Neighbours 0.15–0.4 m apart, joined through their mirrors, glass ghosts or the
+    closing, can make one piece no wider than a van (a car and half its neighbour, seen
+    at their ends from a low scanner: 2.9 m × 2.4 m), which no size bound refuses. Across
+    the row (perpendicular to the axis most whole vehicles around share, :func:`_row_axis`)
+    the returns of their lower bodies (0.3–0.85 m: below the mirrors and the glass) leave
+    the gap between them empty; one car's do not — its bumper or its sides run across. A
+    piece of 2 ``n_min`` points or more is cut at the widest run of 5 cm slices at least
+    ``row_gap`` wide that hold almost none of its lower-body returns (≤ 0.2 %), with a
+    fifth of them and 0.5 m on either side. The join that follows puts back one vehicle's
+    two sides if they were parted (their union lies along the row, nothing between them).
+    On the development sets (all seven) `row_gap` 0.05 / 0.1 / 0.15 / 0.2 m: found 683 /
+    683 / 681 / 680 of 704 vehicles, false instances 15 each; without it 676 and 16."""
+    st = [s for _, _, s in items]
+    whole = [k for k, s in enumerate(st) if s.n_points >= config.n_min and _is_whole(s, config)]
+    centres = np.array([st[k].center_xy for k in whole]).reshape(-1, 2)
+    yaws = np.array([st[k].yaw_deg for k in whole])
+    out = []
+    for k, item in enumerate(items):
+        idx, score, stats = item
+        cut = None
+        if stats.n_points >= 2 * config.n_min and stats.width >= 1.0:
+            others = [i for i, w in enumerate(whole) if w != k]
+            row = _row_axis(centres[others], yaws[others], np.asarray(stats.center_xy))
+            if row is not None:
+                cut = _row_gap_cut(xyz[idx], ground, rot, row, config)
+        if cut is None:
+            out.append(item)
+            continue
+        for part in (idx[cut], idx[~cut]):
+            out.append((part, score, instance_stats(xyz[part], ground, config)))
+    return out
+
+
+def _row_gap_cut(p: np.ndarray, ground: Plane, rot: np.ndarray, row: float, config: FilterConfig,
+                 ) -> np.ndarray | None:
+    """One side (mask of ``p``) of the widest empty lower-body gap across the row (angle
+    ``row``, degrees) that :func:`_part_across_row` cuts at, or None."""
+    h = ground.height(p)
+    low = (h >= 0.3) & (h <= 0.85)
+    if low.sum() < config.n_min:
+        return None
+    a = np.radians(row + 90.0)
+    u = (p @ rot) @ np.array([np.cos(a), np.sin(a)])
+    ul = u[low]
+    lo, hi = np.percentile(ul, [1, 99])
+    edges = np.arange(lo, hi + 0.05, 0.05)
+    if len(edges) < 6:
+        return None
+    counts = np.histogram(ul, edges)[0]
+    empty = np.r_[False, counts <= max(1, int(0.002 * len(ul))), False]
+    starts = np.flatnonzero(~empty[:-1] & empty[1:])  # runs of empty slices [start, stop)
+    stops = np.flatnonzero(empty[:-1] & ~empty[1:])
+    best = None
+    for i, j in zip(starts, stops):
+        width = (j - i) * 0.05
+        at = (edges[i] + edges[j]) / 2
+        share = np.mean(ul < at)
+        if (width >= config.row_gap and min(share, 1 - share) >= 0.2 and at - lo >= 0.5 and hi - at >= 0.5
+                and (best is None or width > best[0])):
+            best = (width, at)
+    return None if best is None else u < best[1]
+
+
 def _row_yaw(centres: np.ndarray, yaws: np.ndarray, at: np.ndarray, radius: float = 10.0) -> float | None:
     """The long-axis angle (degrees, mod 180) most of the whole vehicles within ``radius`` of
     ``at`` share (``centres``/``yaws`` of confidently whole vehicles): the yaw with the most
@@ -454,8 +538,7 @@ def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceSta
     tried: dict[tuple[int, int], bool] = {}
     union: dict[tuple[int, int], InstanceStats] = {}
     while True:
-        whole = [k for k, s in enumerate(st) if alive[k] and s.length >= 3.8
-                 and s.length >= 1.8 * s.width and check(s, config) is None]
+        whole = [k for k, s in enumerate(st) if alive[k] and _is_whole(s, config)]
         centres = np.array([st[k].center_xy for k in whole]).reshape(-1, 2)
         yaws = np.array([st[k].yaw_deg for k in whole])
         joined = None
@@ -478,12 +561,7 @@ def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceSta
                 tried[(a, b)] = False
                 continue
             keep = [i for i, k in enumerate(whole) if k not in (a, b)]
-            # the vehicles within 10 m, else within 25 m: where a low scanner saw few vehicles
-            # whole, the other rows of the level share the axis (a ring seen from both aisles
-            # was three pieces; on the development sets 3 false instances fewer, 2 more found)
-            row = _row_yaw(centres[keep], yaws[keep], np.array(u.center_xy))
-            if row is None:
-                row = _row_yaw(centres[keep], yaws[keep], np.array(u.center_xy), radius=25.0)
+            row = _row_axis(centres[keep], yaws[keep], np.array(u.center_xy))
             if row is None or abs((u.yaw_deg - row + 90.0) % 180.0 - 90.0) > config.join_max_row_angle:
                 continue
             joined = (a, b, idx, u)

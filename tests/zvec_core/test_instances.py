@@ -457,3 +457,41 @@ def test_join_ends_takes_the_row_from_farther_vehicles_and_joins_pieces_spanning
     for alone in ("short a", "short b", "end a", "end b"):
         assert (alone,) in groups
     assert len(out) == len(items) - 1
+
+
+def test_part_across_row_parts_two_neighbours_where_their_lower_bodies_leave_a_gap(rng):
+    """A car and half its neighbour, seen at their ends from a low scanner, are one piece
+    2.9 m across (no size bound refuses it): across the row their lower bodies leave the
+    0.3 m gap between them empty, and it is parted there. One car whose bumper runs across
+    is not; nor is anything where no row is known."""
+    from zvec_core.bev import leveling_rotation
+    from zvec_core.instances import _part_across_row
+
+    ground = Plane(normal=(0.0, 0.0, 1.0), d=0.0, inliers=0, rmse=0.0)
+    rot = leveling_rotation(ground.normal)[:2].T
+    row = [_box_points(rng, x, x + 1.8, 20.0, 24.5, 4000) for x in (0.0, 2.2, 4.4)]  # whole cars, along y
+
+    def end(x0, x1, n=1500):  # an end seen from the aisle: bumper, lights and the roof's edge
+        return np.concatenate([_box_points(rng, x0, x1, 0.0, 0.3, n, z=(0.3, 0.85)),
+                               _box_points(rng, x0, x1, 0.2, 1.2, n, z=(0.9, 1.45))])
+
+    mirrors = _box_points(rng, 1.8, 2.1, 0.6, 0.8, 60, z=(0.95, 1.1))  # bridging the gap, above the body
+    pair = np.concatenate([end(0.0, 1.8), end(2.1, 3.0, 800), mirrors])
+    car = end(6.0, 7.8)
+    clouds = row + [pair, car]
+    xyz = np.concatenate(clouds)
+    owner = np.repeat(np.arange(len(clouds)), [len(c) for c in clouds])
+    items = [(np.flatnonzero(owner == k), 1.0) for k in range(len(clouds))]
+    items = [(idx, sc, instance_stats(xyz[idx], ground, CFG)) for idx, sc in items]
+    out = _part_across_row(xyz, items, ground, rot, CFG)
+    assert len(out) == len(items) + 1
+    pieces = [idx for idx, _, _ in out if (owner[idx] == 3).all()]
+    assert len(pieces) == 2
+    first = np.flatnonzero((owner == 3) & (xyz[:, 0] < 1.8))
+    second = np.flatnonzero((owner == 3) & (xyz[:, 0] > 2.1))
+    assert sorted(len(np.intersect1d(p, first)) for p in pieces) == [0, len(first)]  # cut in the gap
+    assert sorted(len(np.intersect1d(p, second)) for p in pieces) == [0, len(second)]
+    assert any(len(idx) == len(car) and (owner[idx] == 4).all() for idx, _, _ in out)  # the car: whole
+    # no whole vehicle anywhere: no row to part across
+    alone = [(idx, sc, stt) for idx, sc, stt in items if (owner[idx] >= 3).all()]
+    assert len(_part_across_row(xyz, alone, ground, rot, CFG)) == len(alone)

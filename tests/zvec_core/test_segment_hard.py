@@ -24,6 +24,22 @@ def _segment(g):
     return cleaned, inst
 
 
+def _one_instance_per_vehicle(g, cleaned, inst):
+    """Every accepted instance matches one vehicle (IoU ≥ 0.5), none twice; the vehicles
+    matched."""
+    label = g.label[cleaned.index]
+    size = np.bincount(label[label >= 0], minlength=len(g.vehicles))
+    matched = set()
+    for i in (i for i in inst if i.accepted):
+        lab = label[i.indices]
+        ids, n = np.unique(lab[lab >= 0], return_counts=True)
+        best = int(ids[np.argmax(n)])
+        assert n.max() / (size[best] + len(lab) - n.max()) >= 0.5, (i.stats, dict(zip(ids.tolist(), n.tolist())))
+        assert best not in matched
+        matched.add(best)
+    return matched, {v["id"] for v in g.vehicles if size[v["id"]] >= 300}
+
+
 def test_cars_beside_pillars_take_none_of_the_pillar():
     """Every bay has a pillar 0.15–0.2 m from the car beside it (was: 2 000–2 900 pillar
     points inside the car's instance)."""
@@ -353,18 +369,22 @@ def test_cars_seen_only_at_their_ends_by_a_low_scanner_are_one_instance_each():
     g = make_level(LevelConfig(seed=100, layout="two_rows", bays=5, fill=1.0, negatives=0,
                                scanner_height=(1.3, 1.5), points=1_000_000, surface_density=50))
     cleaned, inst = _segment(g)
-    label = g.label[cleaned.index]
-    size = np.bincount(label[label >= 0], minlength=len(g.vehicles))
-    matched = set()
-    for i in (i for i in inst if i.accepted):
-        lab = label[i.indices]
-        ids, n = np.unique(lab[lab >= 0], return_counts=True)
-        best = int(ids[np.argmax(n)])
-        assert n.max() / (size[best] + len(lab) - n.max()) >= 0.5, (i.stats, dict(zip(ids.tolist(), n.tolist())))
-        assert best not in matched
-        matched.add(best)
-    seen = {v["id"] for v in g.vehicles if size[v["id"]] >= 300}
+    matched, seen = _one_instance_per_vehicle(g, cleaned, inst)
     assert len(seen) == 10 and matched == seen, sorted(seen - matched)
+
+
+def test_neighbours_in_one_piece_are_parted_where_their_lower_bodies_leave_a_gap():
+    """A scanner at 1.3–1.5 m, neighbours 0.28–0.3 m apart: a car and part of its neighbour
+    came as one piece no size bound refuses (2.9 m × 2.4 m; 4.0 m × 2.5 m), twice on this
+    level: 12 of 14 found. Across the row their lower bodies leave the gap empty; now every
+    car is one accepted instance."""
+    from zvec_core.synth.splits import _TUNE
+
+    g = make_level(LevelConfig(seed=50_200, bays=8, **{**_TUNE, "side_gap": (0.28, 0.30), "wall_gap": (0.15, 0.2),
+                                                        "scanner_height": (1.3, 1.5)}))
+    cleaned, inst = _segment(g)
+    matched, seen = _one_instance_per_vehicle(g, cleaned, inst)
+    assert len(seen) == 14 and matched == seen, sorted(seen - matched)
 
 
 def test_a_low_wall_seen_only_between_the_vehicles_in_front_of_it_goes_whole():
