@@ -217,18 +217,29 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     for k, (idx, score, stats) in enumerate(split):
         if is_end_view(stats, config):
             stats.view = "end"
-        reason = check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config, stats.yaw_deg)
+        reason = check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config, stats.yaw_deg,
+                                                              stats.height)
         out.append(Instance(k, idx, float(score), stats, reason is None, reason,
                             vehicle_confidence(stats, config)))
     return out
 
 
-def _row_of_small_things(xy: np.ndarray, config: FilterConfig, angle: float | None = None) -> str | None:
+# the tallest of the small things side by side: touring motorcycles with their screens up
+# stand 1.4–1.5 m, scooters 1.3–1.4 m, bicycles and trolleys ~1.1 m. Taller, the pieces are a
+# vehicle's seen in stripes (a city car's sides and end from a low scanner, a sparse van's
+# scan lines): on the development sets all three instances this rule refused were vehicles,
+# and exempting those 1.5 m or taller found them (no false instance more)
+_SMALL_THINGS_MAX_HEIGHT = 1.5
+
+
+def _row_of_small_things(xy: np.ndarray, config: FilterConfig, angle: float | None = None,
+                         height: float | None = None) -> str | None:
     """A reason if the footprint, cut across its long axis at every empty gap of 15 cm or
     more, falls into three or more pieces each narrower than ``w_min`` — motorcycles,
-    bicycles or trolleys side by side. (A car that a shadow cut in two is two long pieces.)
+    bicycles or trolleys side by side — and the instance (``height``, when known) is lower
+    than ``_SMALL_THINGS_MAX_HEIGHT``. (A car that a shadow cut in two is two long pieces.)
     ``angle``: the footprint's long-axis angle, when known (else computed)."""
-    if len(xy) < 3:
+    if len(xy) < 3 or (height is not None and height >= _SMALL_THINGS_MAX_HEIGHT):
         return None
     if angle is None:
         _, _, _, angle = footprint(xy)

@@ -182,6 +182,10 @@ def test_a_row_of_small_things_and_what_is_not_one():
     wide = np.concatenate([block(0.0, 0.8), block(1.1, 1.5), block(2.9, 0.8)])  # one as wide as a car
     assert _row_of_small_things(wide, CFG) is None
     assert _row_of_small_things(row[:2], CFG) is None
+    # touring motorcycles with their screens up stand 1.4–1.5 m; a thing 1.5 m tall or more,
+    # seen in stripes, is a vehicle's (a city car's sides and end from a low scanner)
+    assert _row_of_small_things(row, CFG, height=1.45) is not None
+    assert _row_of_small_things(row, CFG, height=1.5) is None and _row_of_small_things(row, CFG, height=1.9) is None
 
 
 def _profile(rng, *blocks):

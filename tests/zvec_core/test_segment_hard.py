@@ -33,6 +33,7 @@ def _one_instance_per_vehicle(g, cleaned, inst):
     for i in (i for i in inst if i.accepted):
         lab = label[i.indices]
         ids, n = np.unique(lab[lab >= 0], return_counts=True)
+        assert len(ids), ("an accepted instance holds no vehicle", i.stats)
         best = int(ids[np.argmax(n)])
         assert n.max() / (size[best] + len(lab) - n.max()) >= 0.5, (i.stats, dict(zip(ids.tolist(), n.tolist())))
         assert best not in matched
@@ -385,6 +386,25 @@ def test_neighbours_in_one_piece_are_parted_where_their_lower_bodies_leave_a_gap
     cleaned, inst = _segment(g)
     matched, seen = _one_instance_per_vehicle(g, cleaned, inst)
     assert len(seen) == 14 and matched == seen, sorted(seen - matched)
+
+
+def test_a_city_car_seen_in_stripes_is_not_taken_for_motorcycles_side_by_side():
+    """A scanner at 1.3–1.5 m sees this city car (1.5 m tall) as three stripes each under
+    1.3 m wide, which the rule for motorcycles, bicycles and trolleys side by side refused.
+    Things that tall are a vehicle's: it is accepted (IoU ≥ 0.8), nothing on the level is
+    refused as small things side by side."""
+    from zvec_core.synth.splits import _TUNE
+
+    g = make_level(LevelConfig(seed=50_100, bays=8, **{**_TUNE, "scanner_height": (1.3, 1.5)}))
+    cleaned, inst = _segment(g)
+    label = g.label[cleaned.index]
+    car = np.flatnonzero(label == 9)
+    assert g.vehicles[9]["family"] == "city" and len(car) >= 1000
+    holding = max(inst, key=lambda i: np.count_nonzero(label[i.indices] == 9))
+    assert holding.accepted, holding.reason
+    iou = np.count_nonzero(label[holding.indices] == 9) / len(np.union1d(holding.indices, car))
+    assert iou >= 0.8
+    assert not any((i.reason or "").endswith("(motorcycles, bicycles, trolleys)") for i in inst)
 
 
 def test_a_low_wall_seen_only_between_the_vehicles_in_front_of_it_goes_whole():
