@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel
 
-from .bev import BEVImage, gather_csr, leveling_rotation
+from .bev import BODY_BAND, BEVImage, gather_csr, leveling_rotation
 from .config import FilterConfig
 from .preprocess import Plane
 from .segment import InstanceMask
@@ -382,7 +382,8 @@ def _part_across_row(xyz: np.ndarray, items: list[tuple[np.ndarray, float, Insta
     closing, can make one piece no wider than a van (a car and half its neighbour, seen
     at their ends from a low scanner: 2.9 m × 2.4 m), which no size bound refuses. Across
     the row (perpendicular to the axis most whole vehicles around share, :func:`_row_axis`)
-    the returns of their lower bodies (0.3–0.85 m: below the mirrors and the glass) leave
+    the returns of their lower bodies (:data:`~zvec_core.bev.BODY_BAND`, 0.3–0.85 m: below
+    the mirrors and the glass) leave
     the gap between them empty; one car's do not — its bumper or its sides run across. A
     piece of 2 ``n_min`` points or more is cut at the widest run of 5 cm slices at least
     ``row_gap`` wide that hold almost none of its lower-body returns (≤ 0.2 %), with a
@@ -416,7 +417,7 @@ def _row_gap_cut(p: np.ndarray, ground: Plane, rot: np.ndarray, row: float, conf
     """One side (mask of ``p``) of the widest empty lower-body gap across the row (angle
     ``row``, degrees) that :func:`_part_across_row` cuts at, or None."""
     h = ground.height(p)
-    low = (h >= 0.3) & (h <= 0.85)
+    low = (h >= BODY_BAND[0]) & (h <= BODY_BAND[1])
     if low.sum() < config.n_min:
         return None
     a = np.radians(row + 90.0)
