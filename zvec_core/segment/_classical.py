@@ -117,6 +117,27 @@ def refine_labels(pieces: np.ndarray, bev: BEVImage, cfg: ClassicalSegmenterConf
     return labels
 
 
+def _tally(labels: np.ndarray, body: np.ndarray):
+    """The connected pieces of ``body`` inside instances (8-connected) and how many pixels
+    of each piece each instance holds: (pieces image, piece count n, label count m, the
+    pieces' mask, each such pixel's piece × m + label, the distinct pairs, their counts)."""
+    pieces, n = ndi.label(body & (labels > 0), structure=np.ones((3, 3)))
+    m = int(labels.max()) + 1
+    sel = pieces > 0
+    pair = pieces[sel].astype(np.int64) * m + labels[sel]
+    keys, counts = np.unique(pair, return_counts=True)
+    return pieces, n, m, sel, pair, keys, counts
+
+
+def _most(group: np.ndarray, member: np.ndarray, counts: np.ndarray, size: int) -> np.ndarray:
+    """For each group id below ``size``, the member with the largest count (0 where the
+    group has none): the last of each group when sorted by count."""
+    out = np.zeros(size, np.int64)
+    o = np.lexsort((counts, group))
+    out[group[o]] = member[o]
+    return out
+
+
 def _reassign_strays(labels: np.ndarray, body: np.ndarray) -> np.ndarray:
     """Give each stray part of an instance to the neighbour its own returns join it to.
 
@@ -130,22 +151,13 @@ def _reassign_strays(labels: np.ndarray, body: np.ndarray) -> np.ndarray:
     given to the instance it belongs to most — only where that instance's largest piece it
     is (the body of a car, not a fragment). An instance's largest piece never moves, so two
     neighbours joined through their lower bodies stay as the segmenter left them."""
-    pieces, n = ndi.label(body & (labels > 0), structure=np.ones((3, 3)))
+    pieces, n, m, sel, pair, keys, counts = _tally(labels, body)
     if n < 2:
         return labels
-    m = int(labels.max()) + 1
-    sel = pieces > 0
-    pair = pieces[sel].astype(np.int64) * m + labels[sel]
-    keys, counts = np.unique(pair, return_counts=True)
     piece_of, lab_of = keys // m, keys % m
-    # each label's largest piece, and each piece's label holding most of it (the last of
-    # each group when sorted by count)
-    main_piece = np.zeros(m, np.int64)
-    o = np.lexsort((counts, lab_of))
-    main_piece[lab_of[o]] = piece_of[o]
-    owner = np.zeros(n + 1, np.int64)
-    o = np.lexsort((counts, piece_of))
-    owner[piece_of[o]] = lab_of[o]
+    # each label's largest piece, and each piece's label holding most of it
+    main_piece = _most(lab_of, piece_of, counts, m)
+    owner = _most(piece_of, lab_of, counts, n + 1)
     go = (owner[piece_of] != lab_of) & (main_piece[lab_of] != piece_of) & (main_piece[owner[piece_of]] == piece_of)
     if not go.any():
         return labels
@@ -198,13 +210,9 @@ def _unite_bodies(labels: np.ndarray, body: np.ndarray, returns: np.ndarray, res
     through pixels with ``returns`` (a car's upper part is joined to its own lower body, not
     across the empty gap to its neighbour's), and what that leaves (closing's fill) goes to
     the nearest grown pixel. Labels stay 1…K."""
-    comps, n = ndi.label(body & (labels > 0), structure=np.ones((3, 3)))
+    comps, n, m, _, _, keys, counts = _tally(labels, body)
     if n < 1:
         return labels
-    m = int(labels.max()) + 1
-    sel = comps > 0
-    pair = comps[sel].astype(np.int64) * m + labels[sel]
-    keys, counts = np.unique(pair, return_counts=True)
     comp_of, lab_of = keys // m, keys % m
     size = np.bincount(comp_of, weights=counts, minlength=n + 1)
     holds = (counts >= share * size[comp_of]) & (counts >= min_pixels)
@@ -238,9 +246,7 @@ def _unite_bodies(labels: np.ndarray, body: np.ndarray, returns: np.ndarray, res
     is_cut = np.zeros(n + 1, bool)
     is_cut[new] = True
     stays = ~is_cut[comp_of] & np.isin(lab_of, touched)
-    o = np.lexsort((counts[stays], lab_of[stays]))
-    main = np.zeros(m, np.int64)
-    main[lab_of[stays][o]] = comp_of[stays][o]
+    main = _most(lab_of[stays], comp_of[stays], counts[stays], m)
     kept_body = region & (comps > 0) & (main[labels] == comps)
     seeds[kept_body] = labels[kept_body]
     fresh = region & is_cut[comps]
