@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from zvec_core.complete import get_completer
 from zvec_core.complete._body import (K, _NAMES, Body, _batch, _far_end_prior, _Objective, _pack, _wheel_positions,
-                                      end_seen, far_wheel_length, fit_body)
+                                      _abrupt_share, end_seen, face_fill, far_wheel_length, fit_body)
 from zvec_core.complete._prior import observed_spacing
 
 
@@ -131,6 +131,42 @@ def test_end_faces_seen_or_not():
     front = pts[(pts[:, 0] > 0) | (pts[:, 1] > ground + 0.7 * height)]
     front = front[front[:, 0] > -0.3]
     assert end_seen(front, ground, height, 1) and not end_seen(front, ground, height, -1)
+
+
+def test_a_section_where_the_view_was_cut_off_is_not_an_end_face():
+    truth = _car()
+    pts = truth.sample(0.004)
+    ground, height = truth.ground, truth.height
+    # the rear quarter cut away: the last slice at −x is a full section through the cabin
+    # (sills to roof, both side panels), as tall and as deep as an end face, but with
+    # nothing between the panels — inside the car
+    kept = pts[pts[:, 0] > truth.x_r + 0.25 * truth.length]
+    rear = kept[:, 0] < kept[:, 0].min() + 0.03
+    front = kept[:, 0] > kept[:, 0].max() - 0.03
+    assert face_fill(kept, rear, ground, height) == 0.0
+    assert face_fill(kept, front, ground, height) >= 0.75  # bumper, number plate, lights
+    assert not end_seen(kept, ground, height, -1) and end_seen(kept, ground, height, 1)
+
+
+def test_unseen_ends_extend_where_the_view_stops_abruptly():
+    truth = _car()
+    pts = truth.sample(0.004)
+    ground, height = truth.ground, truth.height
+    # the rear quarter cut away (an abrupt stop) and the front never seen face-on: of its
+    # last 15 % only the bonnet and wings, thinning out towards the nose
+    rng = np.random.default_rng(0)
+    t = (pts[:, 0] - (truth.x_f - 0.15 * truth.length)) / (0.15 * truth.length)
+    fade = (t > 0) & ((pts[:, 1] < ground + 0.5 * height) | (rng.random(len(pts)) < t))
+    kept = pts[(pts[:, 0] > truth.x_r + 0.25 * truth.length) & ~fade]
+    assert not end_seen(kept, ground, height, -1) and not end_seen(kept, ground, height, 1)
+    assert _abrupt_share(kept, -1) == 1.0 and _abrupt_share(kept, 1) == 0.0
+    fitted, info = fit_body(kept, 0.0, True, ground=ground)
+    assert info["ends_seen"] == [False, False]
+    # the length a typical car has for its width, all of what is missing at the rear
+    assert fitted.x_f == pytest.approx(kept[:, 0].max(), abs=0.06)
+    assert kept[:, 0].min() - fitted.x_r > 0.12  # (half of it each side before: 0.07)
+    # a view with no abrupt stop at either end extends both alike
+    assert _abrupt_share(pts[~fade & (pts[:, 1] > ground + 0.6 * height)], -1) == 0.5
 
 
 def test_far_end_prior_gives_a_hidden_front_a_bonnet():

@@ -275,9 +275,10 @@ def test_confidence_ranks_generated_points_by_their_true_error(garage_vehicles):
 
 
 def test_a_view_cut_off_at_one_end_is_extended_there(garage_vehicles):
-    """A whole vehicle's view with its last quarter cut away (a neighbour, a pillar) passes
-    both ends' tests for an end face; its length for its width gives it away, and the body
-    is extended at the cut end, not the other."""
+    """A vehicle seen at one end with that end's quarter cut away (a neighbour, a pillar):
+    the section left there is no end face (nothing between the side panels), and the view
+    stops abruptly there while it fades out at the far end; the body is extended at the
+    cut end, not the other."""
     from zvec_core.normalize import normalize
 
     done_any = 0
@@ -285,18 +286,21 @@ def test_a_view_cut_off_at_one_end_is_extended_there(garage_vehicles):
         can, t = normalize(pts)
         ground = t.ground_height(pts, np.array([0.0, 0.0, 1.0]), 0.0)
         whole = get_completer().complete(can, ground=ground)
-        if whole.info["ends_seen"] != [True, True]:
+        if sum(whole.info["ends_seen"]) != 1:
             continue
-        cut = can[can[:, 0] < can[:, 0].min() + 0.72 * np.ptp(can[:, 0])]  # the +x end cut away
+        end = 1 if whole.info["ends_seen"][1] else -1
+        u = end * (can[:, 0] - can[:, 0].mean())
+        cut = can[u < np.percentile(u, 100) - 0.25 * np.ptp(u)]  # the seen end's quarter cut away
         done = get_completer().complete(cut, ground=ground)
-        if done.info["cut_off_end"] is None:
-            continue
+        if done.info["ends_seen"][(end + 1) // 2]:
+            continue  # (a view whose face runs deeper than the quarter: part of it left)
         done_any += 1
-        assert done.info["cut_off_end"] == 1
+        assert done.info["ends_seen"] == [False, False]
         gen = done.points[done.generated]
-        grown = gen[:, 0].max() - cut[:, 0].max(), cut[:, 0].min() - gen[:, 0].min()
-        assert grown[0] > 0.1 and grown[0] > 2 * grown[1], grown  # (the fit may move a seen end a little)
-    assert done_any >= 1
+        v, w = end * gen[:, 0], end * cut[:, 0]
+        grown = v.max() - w.max(), w.min() - v.min()  # at the cut end, at the other
+        assert grown[0] > 0.1 and grown[0] > 2 * grown[1], grown
+    assert done_any >= 5
 
 
 def test_min_confidence_drops_only_the_less_trusted_points(side_view):
@@ -359,5 +363,6 @@ def test_the_body_spans_every_measured_point_and_reads_the_ends_from_them(side_v
     # (an end the fit may move, by at most 0.05)
     assert body.x_f >= x.max() - 0.05 and body.x_r <= x.min() + 0.05
     assert info["ends_seen"] == info_whole["ends_seen"]
-    short, _ = fit_body(subset, z0, False, ground=g)
-    assert short.x_f < x.max() - 0.1  # without the evidence it would stop short
+    short, info_short = fit_body(subset, z0, False, ground=g)
+    # without the evidence the +x end would read as the section where the view was cut off
+    assert info_whole["ends_seen"][1] and not info_short["ends_seen"][1]

@@ -392,13 +392,58 @@ def cut_end(points: np.ndarray, ground: float, height: float, depth: float = 0.0
 
 def end_seen(points: np.ndarray, ground: float, height: float, end: int, depth: float = 0.03) -> bool:
     """Whether an end face was observed: its extreme slice holds a share of the points,
-    reaches down to bumper height and spans a fifth of the height (bumper to bonnet; a
-    roof or bonnet edge cut off by occlusion does not)."""
+    reaches down to bumper height, spans a fifth of the height (bumper to bonnet; a roof
+    or bonnet edge cut off by occlusion does not) and is a face (:func:`face_fill`: a body
+    cut off by an occluder, or by the end of the view, shows its side panels and roof edge
+    in its last slice and nothing between them)."""
     x = points[:, 0]
     sel = x > x.max() - depth if end > 0 else x < x.min() + depth
     y = points[sel, 1]
     return bool(len(y) >= max(5, 0.002 * len(points)) and np.percentile(y, 5) < ground + 0.4 * height
-                and np.ptp(np.percentile(y, [5, 95])) > 0.2 * height)
+                and np.ptp(np.percentile(y, [5, 95])) > 0.2 * height
+                and face_fill(points, sel, ground, height) >= FACE_FILL)
+
+
+# share of the middle of an end's lower half that an end face seen fills (:func:`face_fill`).
+# On the tune split's garage vehicles (71, end faces seen from the aisle, and the same
+# vehicles with their seen end cut away): seen faces 0.66 at the 5th percentile (1.0 median),
+# the slices where a cut left the body 0 median, 0.12 at the 90th
+FACE_FILL = 0.25
+
+
+def face_fill(points: np.ndarray, sel: np.ndarray, ground: float, height: float) -> float:
+    """Share of the cells of a 4 × 4 grid over the middle half of the width (the observed
+    width above 0.35 of the height) and the lower half of the height (0.1–0.55: bumper,
+    number plate, lights) that the points ``sel`` of an end slice fall in."""
+    above = points[points[:, 1] > ground + 0.35 * height]
+    if len(above) < 2:
+        return 0.0
+    z_lo, z_hi = np.percentile(above[:, 2], [1, 99])
+    sl = points[sel]
+    zb = np.floor((sl[:, 2] - z_lo) / max(z_hi - z_lo, 1e-9) * 8).astype(np.int64) - 2
+    yb = np.floor((sl[:, 1] - ground - 0.1 * height) / (0.9 * height) * 8).astype(np.int64)
+    ok = (zb >= 0) & (zb < 4) & (yb >= 0) & (yb < 4)
+    return float(len(np.unique(zb[ok] * 4 + yb[ok])) / 16)
+
+
+# share of a view's points in an end's last slice (3 % of the extent) from which the view
+# stops abruptly there. On the tune split's 71 garage vehicles with their seen end cut away:
+# the cut ends 2.4–15 % (5th percentile 3.7 %), the unseen far ends 0.05–1.2 %; a rounded
+# nose that failed the end-face test holds 0.1–0.3 % at its tip
+ABRUPT = 0.015
+
+
+def _abrupt_share(points: np.ndarray, end: int, depth: float = 0.03) -> float:
+    """Of an extension at two unseen ends, the share that goes to ``end``. A view cut off
+    by an occluder (or where a part was cut away) stops in a full section, ≥ ``ABRUPT`` of
+    its points in the last slice; a view that fades out towards an end it never saw holds
+    few there. Ends that stop abruptly share the extension in proportion to their last
+    slices' points; with none, or no difference, half each."""
+    x = points[:, 0]
+    n = {e: np.count_nonzero(x > x.max() - depth if e > 0 else x < x.min() + depth) for e in (-1, 1)}
+    n = {e: k if k >= ABRUPT * len(points) else 0 for e, k in n.items()}
+    total = n[-1] + n[1]
+    return 0.5 if total == 0 else n[end] / total
 
 
 def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | None = None,
@@ -466,8 +511,9 @@ def fit_body(points: np.ndarray, z0: float, symmetric: bool, *, ground: float | 
             x_r -= extra
         elif seen[-1]:
             x_f += extra
-        else:
-            x_r, x_f = x_r - extra / 2, x_f + extra / 2
+        else:  # neither end seen: the view stops abruptly where it was cut off
+            rear = _abrupt_share(ev, -1)
+            x_r, x_f = x_r - extra * rear, x_f + extra * (1 - rear)
     n_knots = K  # (fewer knots for sparse inputs make their roof line differ more, not less)
     knots = np.linspace(x_r, x_f, n_knots)
     tops = np.full(n_knots, np.nan)
