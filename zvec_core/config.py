@@ -272,6 +272,10 @@ class PriorConfig(_Stage):
     end_faces: bool = Field(
         True, description="a vehicle seen from one side: take the symmetry plane from its end faces where seen across"
     )
+    crown_edge: bool = Field(
+        True, description="a view that stops at the roof's full height across the width (the roof's crown, on the "
+        "centre line, at its edge) takes the symmetry plane there"
+    )
     symmetry_max_residual: float = Field(
         0.01, gt=0, description="canonical units; accept a symmetry plane whose mirrored points lie this close"
     )

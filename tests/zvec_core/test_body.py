@@ -165,8 +165,10 @@ def test_unseen_ends_extend_where_the_view_stops_abruptly():
     # the length a typical car has for its width, all of what is missing at the rear
     assert fitted.x_f == pytest.approx(kept[:, 0].max(), abs=0.06)
     assert kept[:, 0].min() - fitted.x_r > 0.12  # (half of it each side before: 0.07)
-    # a view with no abrupt stop at either end extends both alike
-    assert _abrupt_share(pts[~fade & (pts[:, 1] > ground + 0.6 * height)], -1) == 0.5
+    # a view that fades out towards both ends extends both alike
+    to_end = np.minimum(pts[:, 0] - truth.x_r, truth.x_f - pts[:, 0]) / (0.15 * truth.length)
+    faded = pts[rng.random(len(pts)) < to_end]
+    assert _abrupt_share(faded, -1) == 0.5
 
 
 def test_far_end_prior_gives_a_hidden_front_a_bonnet():

@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from zvec_core.complete import IdentityCompleter, get_completer
 from zvec_core.complete._body import thin
-from zvec_core.complete._prior import conform, end_face_plane, observed_spacing, symmetry_plane
+from zvec_core.complete._prior import conform, crown_edge, end_face_plane, observed_spacing, symmetry_plane
 from zvec_core.config import CompleteConfig, PriorConfig, load_config
 from zvec_core.errors import ConfigError
 from zvec_core.metrics import chamfer_l1_genpc
@@ -40,6 +40,32 @@ def test_symmetry_plane_of_a_symmetric_view(rng):
     # the true plane: the vehicle's centre line, in the canonical frame
     centre = t.forward(pv.center[None] + [0, 0, pv.height / 2])[0]
     assert z0 == pytest.approx(centre[2], abs=0.01) and residual < 0.01
+
+
+def test_a_view_cut_off_across_the_roof_takes_its_plane_at_the_crown(rng):
+    """The half of a car beyond its centre line (the rest hidden or cut away): its roof is
+    highest at the cut, fallen to a shoulder at the other edge. A flat roof mirrors onto
+    itself about any plane within it (the mirror search finds one in the middle of the
+    half); the crown puts the plane at the cut, and the mirror image and the body rebuild
+    the other half."""
+    from .test_body import _car
+
+    body = _car()
+    pts = body.sample(0.006)
+    pts = pts + rng.normal(0, 0.001, pts.shape)
+    half = pts[pts[:, 2] <= body.z0]
+    assert crown_edge(half) == pytest.approx(body.z0, abs=0.01)
+    assert abs(symmetry_plane(half)[0] - body.z0) > 0.05  # (the mirror search is fooled)
+    assert crown_edge(pts) is None  # a whole car: its roof falls off to both shoulders
+    # a near side and the roof up to the far shoulder: highest in the middle, not at an edge
+    assert crown_edge(pts[pts[:, 2] <= body.z0 + 0.9 * body.half]) is None
+    cut = pts[pts[:, 2] > body.z0]
+    tau = 0.01
+    for crown in (False, True):
+        done = get_completer(CompleteConfig(prior=PriorConfig(crown_edge=crown))).complete(half, ground=body.ground)
+        recall = np.mean(cKDTree(done.points).query(cut)[0] <= tau)
+        assert (done.info.get("symmetry") == "crown at the view's edge") == crown
+        assert recall > 0.9 if crown else recall < 0.7, recall
 
 
 def test_end_face_plane_of_a_box_seen_from_one_side(rng):

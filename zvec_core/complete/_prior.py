@@ -6,7 +6,11 @@ adds points only where the surface was not observed:
 1. **Symmetry plane** z = z₀, estimated from the partial itself: the candidate whose
    mirror image best overlaps the observation (median of mirrored points' nearest-
    neighbour distances, only points away from the candidate voting — robust to the part
-   that has no counterpart, such as a side seen alone). Without symmetric evidence (residual above
+   that has no counterpart, such as a side seen alone). A view that stops across the roof
+   at the roof's full height, fallen off to a shoulder at its other edge, is the half beyond
+   the centre line (:func:`crown_edge`): the plane is at that edge (a flat roof mirrors onto
+   itself about any plane within it, so the mirror search cannot tell). Without symmetric
+   evidence (residual above
    ``symmetry_max_residual`` plus half the observed spacing), a side seen alone takes the
    plane from its end faces where they were seen across (:func:`end_face_plane`); else
    the plane starts half a typical width inward from the seen side and the body fit
@@ -112,6 +116,42 @@ def _width_prior_plane(points: np.ndarray) -> float:
     near_lo = np.mean(z < lo + 0.1 * (hi - lo + 1e-9))
     near_hi = np.mean(z > hi - 0.1 * (hi - lo + 1e-9))
     return float(lo + half) if near_lo >= near_hi else float(hi - half)
+
+
+def crown_edge(points: np.ndarray, *, tol: float = 0.03) -> float | None:
+    """z of the edge where the view stops across the roof at its full height, or None.
+
+    A car's roof is highest on its centre line (its crown; roofs are cambered) and falls
+    off to its shoulders. A view whose roof is highest at one edge of its width, while at
+    the other the roof has fallen off to a shoulder, stops at or beyond the centre line:
+    the rest of the width was hidden (a neighbour, the scanner's own shadow) or cut away.
+    Bins 2 % of the length wide across the width; a bin's roof is its 95th percentile
+    height. None unless the edge's roof is within ``tol`` of the highest bin's and the
+    other edge's lies below it by more than ``2 tol``.
+    """
+    z, y = points[:, 2], points[:, 1]
+    w = 0.02 * float(np.ptp(points[:, 0]))
+    lo, hi = float(z.min()), float(z.max())
+    nb = int((hi - lo) / max(w, 1e-9)) + 1
+    if nb < 5:
+        return None
+    b = np.minimum(((z - lo) / w).astype(np.intp), nb - 1)
+    order = np.argsort(b, kind="stable")
+    bounds = np.searchsorted(b[order], np.arange(nb + 1))
+    need = max(5, int(0.002 * len(points)))
+    tops = np.full(nb, np.nan)
+    for i in range(nb):  # ≤ 50 bins
+        if bounds[i + 1] - bounds[i] >= need:
+            tops[i] = np.percentile(y[order[bounds[i]:bounds[i + 1]]], 95)
+    ok = np.flatnonzero(np.isfinite(tops))
+    if len(ok) < 5:
+        return None
+    first, last = ok[0], ok[-1]
+    peak = float(np.nanmax(tops))
+    for edge, other, z_edge in ((last, first, hi), (first, last, lo)):
+        if tops[edge] >= peak - tol and tops[other] < tops[edge] - 2 * tol:
+            return z_edge
+    return None
 
 
 def end_face_plane(points: np.ndarray, *, depth: float = 0.004, min_points: int = 20,
@@ -244,7 +284,11 @@ class PriorCompleter:
         spacing = min(observed, math.sqrt(_SURFACE_AREA / cfg.target_points))
         spacing = max(spacing, math.sqrt(_SURFACE_AREA / cfg.max_points))
         cover = spacing if observed > 1.5 * spacing else max(cfg.coverage_radius, 1.5 * spacing)
+        crown = crown_edge(fit) if cfg.crown_edge else None
         z0, residual = symmetry_plane(fit)
+        if crown is not None:
+            info["symmetry"] = "crown at the view's edge"
+            z0, residual = crown, 0.0
         # the residual of a sparse observation is at least about half its spacing
         symmetric = residual <= cfg.symmetry_max_residual + 0.5 * observed
         # a clean mirror image (residual ≤ 0.5 % of the length) pins the plane; a rougher
