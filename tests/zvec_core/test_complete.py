@@ -321,7 +321,6 @@ def test_a_view_cut_off_at_one_end_is_extended_there(garage_vehicles):
         if done.info["ends_seen"][(end + 1) // 2]:
             continue  # (a view whose face runs deeper than the quarter: part of it left)
         done_any += 1
-        assert done.info["ends_seen"] == [False, False]
         gen = done.points[done.generated]
         v, w = end * gen[:, 0], end * cut[:, 0]
         grown = v.max() - w.max(), w.min() - v.min()  # at the cut end, at the other

@@ -395,13 +395,14 @@ def end_seen(points: np.ndarray, ground: float, height: float, end: int, depth: 
     reaches down to bumper height, spans a fifth of the height (bumper to bonnet; a roof
     or bonnet edge cut off by occlusion does not) and is a face (:func:`face_fill`: a body
     cut off by an occluder, or by the end of the view, shows its side panels and roof edge
-    in its last slice and nothing between them)."""
+    in its last slice and nothing between them), where the slice holds enough points to
+    tell (``FACE_MIN_POINTS``)."""
     x = points[:, 0]
     sel = x > x.max() - depth if end > 0 else x < x.min() + depth
     y = points[sel, 1]
     return bool(len(y) >= max(5, 0.002 * len(points)) and np.percentile(y, 5) < ground + 0.4 * height
                 and np.ptp(np.percentile(y, [5, 95])) > 0.2 * height
-                and face_fill(points, sel, ground, height) >= FACE_FILL)
+                and (len(y) < FACE_MIN_POINTS or face_fill(points, sel, ground, height) >= FACE_FILL))
 
 
 # share of the middle of an end's lower half that an end face seen fills (:func:`face_fill`).
@@ -409,6 +410,11 @@ def end_seen(points: np.ndarray, ground: float, height: float, end: int, depth: 
 # vehicles with their seen end cut away): seen faces 0.66 at the 5th percentile (1.0 median),
 # the slices where a cut left the body 0 median, 0.12 at the 90th
 FACE_FILL = 0.25
+# a last slice of fewer points is too sparse to tell a face from a section (a 1 % input's
+# end face holds a handful): there the other tests decide alone. On the tune split's
+# robustness protocol (10 garage vehicles) the face test on every slice read F@5 cm from
+# 1 % 0.650 → 0.641; from 30 points on 0.649 (cut ends recall@1 % 0.149 → 0.143)
+FACE_MIN_POINTS = 30
 
 
 def face_fill(points: np.ndarray, sel: np.ndarray, ground: float, height: float) -> float:

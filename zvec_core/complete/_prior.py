@@ -118,39 +118,46 @@ def _width_prior_plane(points: np.ndarray) -> float:
     return float(lo + half) if near_lo >= near_hi else float(hi - half)
 
 
-def crown_edge(points: np.ndarray, *, tol: float = 0.03) -> float | None:
+def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> float | None:
     """z of the edge where the view stops across the roof at its full height, or None.
 
     A car's roof is highest on its centre line (its crown; roofs are cambered) and falls
     off to its shoulders. A view whose roof is highest at one edge of its width, while at
     the other the roof has fallen off to a shoulder, stops at or beyond the centre line:
     the rest of the width was hidden (a neighbour, the scanner's own shadow) or cut away.
-    Bins 2 % of the length wide across the width; a bin's roof is its 95th percentile
-    height. None unless the edge's roof is within ``tol`` of the highest bin's and the
-    other edge's lies below it by more than ``2 tol``.
+    Strips 2 % of the length wide across the width, the outermost two reaching in from the
+    view's edges (its 0.2nd and 99.8th percentiles across: a few strays are no edge); a
+    strip's roof is the 95th percentile of its heights, and only a strip of ``need`` points
+    or more (and 0.2 % of the view's) has one: a 95th percentile of fewer is their highest
+    stray, a sparse view has none, and an edge where the view thins out is no place where
+    it stopped. None unless both edges and four in five strips have a roof, one edge's is
+    within ``tol`` of the highest and the other edge's lies below it by more than ``2 tol``.
+    On the tune split (garage vehicles, a side cut away as the holes benchmark cuts): need
+    20 / 10 / 5 → recall@1 % of the cut side 0.53 / 0.61 / 0.65; at 5 and 10 no view of the
+    robustness protocol (10 vehicles, 50 … 1 %) fires.
     """
     z, y = points[:, 2], points[:, 1]
     w = 0.02 * float(np.ptp(points[:, 0]))
-    lo, hi = float(z.min()), float(z.max())
-    nb = int((hi - lo) / max(w, 1e-9)) + 1
+    lo, hi = np.percentile(z, [0.2, 99.8])
+    nb = int((hi - lo) / max(w, 1e-9))
     if nb < 5:
         return None
-    b = np.minimum(((z - lo) / w).astype(np.intp), nb - 1)
-    order = np.argsort(b, kind="stable")
-    bounds = np.searchsorted(b[order], np.arange(nb + 1))
-    need = max(5, int(0.002 * len(points)))
-    tops = np.full(nb, np.nan)
-    for i in range(nb):  # ≤ 50 bins
-        if bounds[i + 1] - bounds[i] >= need:
-            tops[i] = np.percentile(y[order[bounds[i]:bounds[i + 1]]], 95)
-    ok = np.flatnonzero(np.isfinite(tops))
-    if len(ok) < 5:
+    need = max(need, int(0.002 * len(points)))
+    edges = np.r_[lo, lo + w * (np.arange(1, nb) + 0.5 * ((hi - lo) / w - nb)), hi]
+    b = np.searchsorted(edges, z, side="right") - 1  # strips [edges[i], edges[i + 1])
+    inside = (b >= 0) & (b < nb)
+    order = np.argsort(b[inside], kind="stable")
+    ys = y[inside][order]
+    bounds = np.searchsorted(b[inside][order], np.arange(nb + 1))
+    count = np.diff(bounds)
+    full = count >= need
+    if not (full[0] and full[-1]) or full.mean() < 0.8:
         return None
-    first, last = ok[0], ok[-1]
-    peak = float(np.nanmax(tops))
-    for edge, other, z_edge in ((last, first, hi), (first, last, lo)):
+    tops = np.array([np.percentile(ys[bounds[i]:bounds[i + 1]], 95) if full[i] else -np.inf for i in range(nb)])
+    peak = float(tops.max())
+    for edge, other, z_edge in ((-1, 0, hi), (0, -1, lo)):
         if tops[edge] >= peak - tol and tops[other] < tops[edge] - 2 * tol:
-            return z_edge
+            return float(z_edge)
     return None
 
 
