@@ -14,6 +14,7 @@ from __future__ import annotations
 import ast
 import hashlib
 import importlib
+import threading
 import time
 from pathlib import Path
 
@@ -79,17 +80,27 @@ def _zvec_imports(name: str) -> set[str]:
     return mods | {m.rsplit(".", i)[0] for m in mods for i in range(1, m.count(".") + 1)}
 
 
+# per stage, found once per process and under a lock: two runs in threads parsed the same
+# sources at once, and CPython 3.11's compiler raised "SystemError: AST constructor recursion
+# depth mismatch" in one of them (seen here on 3.11.7, tests/flows/test_concurrency.py)
+_STAGE_MODULES: dict[str, tuple] = {}
+_STAGE_MODULES_LOCK = threading.Lock()
+
+
 def stage_modules(stage: str) -> tuple:
     """The zvec_core modules whose code a stage's artifacts depend on: its roots and all
     they import, transitively (a module imported inside a function included), with the
     packages above them (their ``__init__`` runs too)."""
-    todo, seen = list(_STAGE_ROOTS.get(stage, ())), set()
-    while todo:
-        name = todo.pop()
-        if name not in seen:
-            seen.add(name)
-            todo += _zvec_imports(name) - seen
-    return tuple(importlib.import_module(n) for n in sorted(seen))
+    with _STAGE_MODULES_LOCK:
+        if stage not in _STAGE_MODULES:
+            todo, seen = list(_STAGE_ROOTS.get(stage, ())), set()
+            while todo:
+                name = todo.pop()
+                if name not in seen:
+                    seen.add(name)
+                    todo += _zvec_imports(name) - seen
+            _STAGE_MODULES[stage] = tuple(importlib.import_module(n) for n in sorted(seen))
+        return _STAGE_MODULES[stage]
 
 
 def stage_key(stage: str, config: dict | None, *inputs: str) -> str:
