@@ -7,6 +7,16 @@ hash of its bytes. Writes are atomic (temporary name, then rename; the record la
 reader sees a complete artifact or none. :meth:`ArtifactStore.verify` re-hashes the files:
 an artifact whose file is missing or whose checksum is wrong is recomputed, never trusted.
 
+Each file is stored under a name that starts with its own checksum
+(``<sha256[:16]>-<name>``, the record maps name → stored name), and a stored file is never
+overwritten with other bytes. Two writers of one artifact at once (two runs of a scan
+sharing a store, in two processes or on two machines) may make different bytes — a
+preprocessing record holds its timings, a GPU completion is not bit-reproducible — and with
+plain names the one's files could end under the other's record: its checksums then fail and
+the artifact is lost. Here each record names only its own writer's files, and whichever
+record is written last is a whole artifact (the other's files stay, unreferenced). Records
+written before this layout (no ``paths``) name their files plainly and are read as before.
+
 The root is a local folder by default or any fsspec URL (``s3://bucket/zvec``,
 ``gcs://…``, ``file:///mnt/shared``) so that workers on other machines read the same
 artifacts.
@@ -71,8 +81,11 @@ class ArtifactStore:
     def _dir(self, key: str) -> str:
         return f"{self.root}/{key[:2]}/{key}"
 
-    def path(self, key: str, name: str) -> str:
-        return f"{self._dir(key)}/{name}"
+    def path(self, key: str, name: str, record: dict | None = None) -> str:
+        """Where file ``name`` of artifact ``key`` is stored (read from its record, or
+        ``record`` if given; the plain name for a record without ``paths`` or none)."""
+        rec = record if record is not None else self.record(key)
+        return f"{self._dir(key)}/{(rec or {}).get('paths', {}).get(name, name)}"
 
     # ----------------------------------------------------------------- write
     def _sweep(self, d: str) -> None:
@@ -100,11 +113,12 @@ class ArtifactStore:
     def put(self, key: str, files: dict[str, bytes], meta: dict | None = None) -> str:
         """Store ``files`` (name → bytes) as artifact ``key`` atomically; returns ``key``."""
         d = self._folder(key)
-        sums = {}
+        sums, paths = {}, {}
         for name, data in files.items():
-            self._atomic(f"{d}/{name}", data)
             sums[name] = hashlib.sha256(data).hexdigest()
-        record = {"key": key, "files": sums, "meta": meta or {}}
+            paths[name] = _stored_name(name, sums[name])
+            self._atomic(f"{d}/{paths[name]}", data)
+        record = {"key": key, "files": sums, "paths": paths, "meta": meta or {}}
         self._atomic(f"{d}/{RECORD}", json.dumps(record, indent=1, default=str).encode())
         return key
 
@@ -112,15 +126,16 @@ class ArtifactStore:
         """Store local files (relative name → path, names may hold "/") as artifact ``key``,
         streamed (a scene of hundreds of MB is never held in memory); returns ``key``."""
         d = self._folder(key)
-        sums, names = {}, {}
+        sums, names, paths = {}, {}, {}
         for i, (rel, local) in enumerate(sorted(files.items())):
             name = f"f{i:05d}"
             sums[name], names[name] = _file_sha256(local), rel
-            tmp = _temp_name(f"{d}/{name}")
+            paths[name] = _stored_name(name, sums[name])
+            tmp = _temp_name(f"{d}/{paths[name]}")
             with interrupt.temporary(tmp, self.fs):
                 self.fs.put_file(str(local), tmp)
-                self.fs.mv(tmp, f"{d}/{name}")
-        record = {"key": key, "files": sums, "names": names, "meta": meta or {}}
+                self.fs.mv(tmp, f"{d}/{paths[name]}")
+        record = {"key": key, "files": sums, "names": names, "paths": paths, "meta": meta or {}}
         self._atomic(f"{d}/{RECORD}", json.dumps(record, indent=1, default=str).encode())
         return key
 
@@ -135,7 +150,7 @@ class ArtifactStore:
             tmp = target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex[:8]}")
             try:
                 with interrupt.temporary(tmp):
-                    self.fs.get_file(self.path(key, name), str(tmp))
+                    self.fs.get_file(self.path(key, name, rec), str(tmp))
                     os.replace(tmp, target)
             finally:
                 if tmp.exists():
@@ -163,7 +178,7 @@ class ArtifactStore:
     # ----------------------------------------------------------------- read
     def record(self, key: str) -> dict | None:
         try:
-            with self.fs.open(self.path(key, RECORD), "rb") as f:
+            with self.fs.open(f"{self._dir(key)}/{RECORD}", "rb") as f:
                 return json.loads(f.read())
         except (FileNotFoundError, json.JSONDecodeError, OSError):
             return None
@@ -176,7 +191,7 @@ class ArtifactStore:
         for name, digest in rec["files"].items():
             try:
                 h = hashlib.sha256()
-                with self.fs.open(self.path(key, name), "rb") as f:
+                with self.fs.open(self.path(key, name, rec), "rb") as f:
                     while block := f.read(1 << 22):
                         h.update(block)
                 if h.hexdigest() != digest:
@@ -205,6 +220,12 @@ class ArtifactStore:
     def meta(self, key: str) -> dict:
         rec = self.record(key)
         return rec["meta"] if rec else {}
+
+
+def _stored_name(name: str, digest: str) -> str:
+    """The name file ``name`` with checksum ``digest`` is stored under (see the module's
+    docstring): equal bytes share it, other bytes never overwrite it."""
+    return f"{digest[:16]}-{name}"
 
 
 def _file_sha256(path) -> str:

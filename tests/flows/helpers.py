@@ -29,3 +29,14 @@ def store_whole(store: Path) -> int:
     for folder in folders:
         assert (folder / RECORD).is_file() and st.verify(folder.name), folder
     return len(folders)
+
+
+def artifact_file(folder: Path, name: str) -> Path | None:
+    """Where file ``name`` of the artifact in ``folder`` is stored (its record says; None if
+    the artifact has no such file)."""
+    import json
+
+    from zvec_core.store import RECORD
+
+    rec = json.loads((folder / RECORD).read_text())
+    return folder / rec.get("paths", {}).get(name, name) if name in rec["files"] else None

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from tests.contract import check_run
-from tests.flows.helpers import run_files, store_whole
+from tests.flows.helpers import artifact_file, run_files, store_whole
 from zvec_core.synth import GarageConfig, make_garage, save_scan
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -116,14 +116,14 @@ def test_two_different_scans_share_only_what_their_keys_match(scan, tmp_path):
     m2 = scan_flow(str(other), str(tmp_path / "b"), None, str(store))
     assert m2["summary"]["completed"] == m1["summary"]["completed"]
     second = {p.parent.name for p in store.glob("*/*/_artifact.json")} - first
-    made = {n: [k for k in second if (store / k[:2] / k / n).is_file()]
+    made = {n: [k for k in second if artifact_file(store / k[:2] / k, n)]
             for n in ("record.json", "instances.json", "info.json")}
     assert len(made["record.json"]) == 1 and len(made["instances.json"]) == 1  # its own stages
     done_b = [d for d in m2["instances"] if d["status"] == "completed"]
     hits = [d for d in done_b if d["cache"] == "hit"]
     # every vehicle either made anew or a completion of the first scan's (its key matched)
     assert len(made["info.json"]) + len(hits) == len(done_b)
-    assert len(first & {p.parent.name for p in store.glob("*/*/info.json")}) == m1["summary"]["completed"]
+    assert len(first & {k for k in first if artifact_file(store / k[:2] / k, "info.json")}) == m1["summary"]["completed"]
     m3 = scan_flow(str(scan), str(tmp_path / "a2"), None, str(store))
     assert all(d["cache"] == "hit" for d in m3["instances"] if d["status"] == "completed")
     assert run_files(tmp_path / "a") == run_files(tmp_path / "a2")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tests.contract import check_run
-from tests.flows.helpers import run_files
+from tests.flows.helpers import artifact_file, run_files
 from zvec_core.io import read_cloud
 from zvec_core.synth import GarageConfig, make_garage, save_scan
 
@@ -213,11 +213,11 @@ def test_config_change_recomputes_that_stage_and_after(garage, tmp_path):
     m = scan_flow(str(scan), str(tmp_path / "b"), {"complete": {"prior": {"symmetry": False}}}, store)
     assert all(d["cache"] == "miss" for d in m["instances"] if d["status"] == "completed")
     assert sum(d["status"] == "completed" for d in m["instances"]) >= 5
-    seg_keys = [p.name for p in Path(store).glob("*/*") if (p / "instances.json").is_file()]
+    seg_keys = [p.name for p in _artifacts_with(Path(store), "instances.json")]
     assert len(seg_keys) == 1  # one segmentation artifact for both runs
     # filter config changes: new segmentation artifact, completions for unchanged vehicles hit
     m = scan_flow(str(scan), str(tmp_path / "c"), {"filter": {"n_min": 301}}, store)
-    seg_keys = [p.name for p in Path(store).glob("*/*") if (p / "instances.json").is_file()]
+    seg_keys = [p.name for p in _artifacts_with(Path(store), "instances.json")]
     assert len(seg_keys) == 2
     assert all(d["cache"] == "hit" for d in m["instances"] if d["status"] == "completed")
     assert sum(d["status"] == "completed" for d in m["instances"]) >= 5
@@ -268,7 +268,7 @@ def test_damaged_cache_is_recomputed(garage, reference, tmp_path):
     _, scan = garage
     store = _copied_store(reference, tmp_path)
     m1 = reference[0]
-    done = [p for p in store.glob("*/*/cloud.parquet") if (p.parent / "info.json").is_file()]
+    done = [artifact_file(p, "cloud.parquet") for p in _artifacts_with(store, "info.json")]
     victim = done[0]
     victim.write_bytes(b"garbage")  # a corrupt completion artifact
     m2 = scan_flow(str(scan), str(tmp_path / "r2"), None, str(store))
@@ -736,7 +736,7 @@ def test_a_vehicle_seen_at_one_end_is_kept_as_measured_with_nothing_generated(tm
 
 def _artifacts_with(store: Path, name: str) -> list[Path]:
     """The artifact folders of the store holding a file ``name`` (which stage made them)."""
-    return sorted(p.parent for p in store.glob(f"*/*/{name}"))
+    return sorted(p.parent for p in store.glob("*/*/_artifact.json") if artifact_file(p.parent, name))
 
 
 def test_damaged_or_deleted_artifacts_of_every_stage_are_detected_and_recomputed(garage, reference, tmp_path):
@@ -757,17 +757,17 @@ def test_damaged_or_deleted_artifacts_of_every_stage_are_detected_and_recomputed
     canon = _artifacts_with(store, "transform.json")
     done = _artifacts_with(store, "info.json")
     assert len(loaded) == len(pre) == len(seg) == 1 and len(canon) == len(done) >= 5
-    data = (loaded[0] / "cloud.parquet").read_bytes()
-    (loaded[0] / "cloud.parquet").write_bytes(data[: len(data) // 3])
-    data = bytearray((pre[0] / "cloud.parquet").read_bytes())
+    data = artifact_file(loaded[0], "cloud.parquet").read_bytes()
+    artifact_file(loaded[0], "cloud.parquet").write_bytes(data[: len(data) // 3])
+    data = bytearray(artifact_file(pre[0], "cloud.parquet").read_bytes())
     data[len(data) // 2] ^= 0x40
-    (pre[0] / "cloud.parquet").write_bytes(bytes(data))
-    (seg[0] / "rows.npz").unlink()
+    artifact_file(pre[0], "cloud.parquet").write_bytes(bytes(data))
+    artifact_file(seg[0], "rows.npz").unlink()
     import shutil
 
     shutil.rmtree(canon[0])
-    data = (done[1] / "cloud.parquet").read_bytes()
-    (done[1] / "cloud.parquet").write_bytes(data[:100])
+    data = artifact_file(done[1], "cloud.parquet").read_bytes()
+    artifact_file(done[1], "cloud.parquet").write_bytes(data[:100])
     m2 = scan_flow(str(scan), str(tmp_path / "r2"), None, str(store))
     assert m2["summary"]["failed"] == 0
     assert run_files(reference[1]) == run_files(tmp_path / "r2")

@@ -79,6 +79,32 @@ def test_a_put_that_fails_half_way_leaves_no_valid_artifact(store, monkeypatch):
     assert not store.verify(key) and store.record(key) is None
 
 
+def test_two_writers_of_one_artifact_at_once_leave_one_whole(store):
+    """Two runs write one artifact at the same time with different bytes (timings in a
+    record, a GPU completion): their writes interleave file by file, the first's record
+    last. What is left verifies and holds one writer's files together, never a mix; each
+    record only ever names its own writer's files, so a reader holding the first's record
+    still reads the first's bytes."""
+    key = artifact_key("s", "v", None, "two")
+    mine, theirs = {"a": b"a-1", "b": b"b-1"}, {"a": b"a-2", "b": b"b-2"}
+    other = ArtifactStore(store.url)
+    real = store._atomic
+
+    def interleaved(path, data):
+        real(path, data)
+        if data == mine["a"]:  # the other writer runs whole between our two files
+            other.put(key, theirs)
+
+    store._atomic = interleaved
+    store.put(key, mine)
+    assert store.verify(key)
+    assert {n: store.get_bytes(key, n) for n in "ab"} == mine  # ours, written last
+    stored = {Path(p).name for p in store.fs.ls(store._dir(key), detail=False)}
+    assert {f"{hashlib.sha256(d).hexdigest()[:16]}-{n}" for n, d in theirs.items()} <= stored  # for its readers
+    other.put(key, theirs)  # and a writer after us: its record, its files
+    assert store.verify(key) and {n: store.get_bytes(key, n) for n in "ab"} == theirs
+
+
 def test_files_stored_and_copied_back_verbatim(store, tmp_path):
     src = tmp_path / "run"
     (src / "instances" / "3").mkdir(parents=True)
