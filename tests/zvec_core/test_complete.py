@@ -59,6 +59,11 @@ def test_a_view_cut_off_across_the_roof_takes_its_plane_at_the_crown(rng):
     assert crown_edge(pts) is None  # a whole car: its roof falls off to both shoulders
     # a near side and the roof up to the far shoulder: highest in the middle, not at an edge
     assert crown_edge(pts[pts[:, 2] <= body.z0 + 0.9 * body.half]) is None
+    # as wide as a whole car (the half stretched across to 0.42 of the length) with its roof
+    # highest at one edge: a flat roof with a hole at its other shoulder, not half a car
+    wide = half * [1.0, 1.0, 2.2] + [0.0, 0.0, -1.2 * body.z0]
+    assert np.ptp(wide[:, 2]) > 0.4 * np.ptp(wide[:, 0])
+    assert crown_edge(wide) is None
     cut = pts[pts[:, 2] > body.z0]
     tau = 0.01
     for crown in (False, True):

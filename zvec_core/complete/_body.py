@@ -373,6 +373,12 @@ def _arc_centre(x: np.ndarray, y: np.ndarray, lo: float, hi: float, r: float, gr
     return float(grid[int(np.argmin(np.minimum(np.abs(d - r), 0.2 * r).sum(axis=1)))])
 
 
+def _from_end(x: np.ndarray, end: int) -> np.ndarray:
+    """How far each point lies along X from the view's extreme at ``end`` (−1: the least x,
+    +1: the greatest); an end's last slice of depth d is ``_from_end(x, end) < d``."""
+    return x.max() - x if end > 0 else x - x.min()
+
+
 def cut_end(points: np.ndarray, ground: float, height: float, depth: float = 0.03) -> int:
     """Of a view too short to be a whole vehicle, the end where it was cut off (−1 or +1):
     the one whose extreme slice stands as high as the slice behind it. A real end drops
@@ -381,7 +387,7 @@ def cut_end(points: np.ndarray, ground: float, height: float, depth: float = 0.0
     x = points[:, 0]
     ratio = {}
     for end in (-1, 1):
-        t = (x.max() - x) if end > 0 else (x - x.min())
+        t = _from_end(x, end)
         last, inner = points[t < depth, 1], points[(t >= depth) & (t < 3 * depth), 1]
         if len(last) < 5 or len(inner) < 5:
             ratio[end] = 0.0
@@ -397,8 +403,7 @@ def end_seen(points: np.ndarray, ground: float, height: float, end: int, depth: 
     cut off by an occluder, or by the end of the view, shows its side panels and roof edge
     in its last slice and nothing between them), where the slice holds enough points to
     tell (``FACE_MIN_POINTS``)."""
-    x = points[:, 0]
-    sel = x > x.max() - depth if end > 0 else x < x.min() + depth
+    sel = _from_end(points[:, 0], end) < depth
     y = points[sel, 1]
     return bool(len(y) >= max(5, 0.002 * len(points)) and np.percentile(y, 5) < ground + 0.4 * height
                 and np.ptp(np.percentile(y, [5, 95])) > 0.2 * height
@@ -445,8 +450,7 @@ def _abrupt_share(points: np.ndarray, end: int, depth: float = 0.03) -> float:
     its points in the last slice; a view that fades out towards an end it never saw holds
     few there. Ends that stop abruptly share the extension in proportion to their last
     slices' points; with none, or no difference, half each."""
-    x = points[:, 0]
-    n = {e: np.count_nonzero(x > x.max() - depth if e > 0 else x < x.min() + depth) for e in (-1, 1)}
+    n = {e: np.count_nonzero(_from_end(points[:, 0], e) < depth) for e in (-1, 1)}
     n = {e: k if k >= ABRUPT * len(points) else 0 for e, k in n.items()}
     total = n[-1] + n[1]
     return 0.5 if total == 0 else n[end] / total

@@ -58,6 +58,9 @@ from ._clean import off_surface
 _SURFACE_AREA = 1.6
 # half a typical width per length (European cars 1.7–2.0 m wide at 3.8–5.4 m long)
 _HALF_WIDTH_PER_LENGTH = 0.205
+# no vehicle is wider for its length, mirrors included: the Smart fortwo, 2.69 m long and
+# 1.66 m wide, is about 1.9 m across its mirrors (0.70)
+_MAX_WIDTH_PER_LENGTH = 0.7
 
 
 def observed_spacing(points: np.ndarray, k: int = 8, tree: cKDTree | None = None) -> float:
@@ -131,16 +134,20 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
     or more (and 0.2 % of the view's) has one: a 95th percentile of fewer is their highest
     stray, a sparse view has none, and an edge where the view thins out is no place where
     it stopped. None unless both edges and four in five strips have a roof, one edge's is
-    within ``tol`` of the highest and the other edge's lies below it by more than ``2 tol``.
+    within ``tol`` of the highest and the other edge's lies below it by more than ``2 tol``,
+    and None when twice the view's width would be wider than a vehicle of its length can be
+    (``_MAX_WIDTH_PER_LENGTH``): the view is then of the whole width, its roof flat or a part
+    of it cut away (a hole at one shoulder leaves the roof highest at the other edge).
     On the tune split (garage vehicles, a side cut away as the holes benchmark cuts): need
     20 / 10 / 5 → recall@1 % of the cut side 0.53 / 0.61 / 0.65; at 5 and 10 no view of the
     robustness protocol (10 vehicles, 50 … 1 %) fires.
     """
     z, y = points[:, 2], points[:, 1]
-    w = 0.02 * float(np.ptp(points[:, 0]))
+    length = float(np.ptp(points[:, 0]))
+    w = 0.02 * length
     lo, hi = np.percentile(z, [0.2, 99.8])
     nb = int((hi - lo) / max(w, 1e-9))
-    if nb < 5:
+    if nb < 5 or 2 * (hi - lo) > _MAX_WIDTH_PER_LENGTH * length:
         return None
     need = max(need, int(0.002 * len(points)))
     edges = np.r_[lo, lo + w * (np.arange(1, nb) + 0.5 * ((hi - lo) / w - nb)), hi]
@@ -292,10 +299,11 @@ class PriorCompleter:
         spacing = max(spacing, math.sqrt(_SURFACE_AREA / cfg.max_points))
         cover = spacing if observed > 1.5 * spacing else max(cfg.coverage_radius, 1.5 * spacing)
         crown = crown_edge(fit) if cfg.crown_edge else None
-        z0, residual = symmetry_plane(fit)
         if crown is not None:
             info["symmetry"] = "crown at the view's edge"
             z0, residual = crown, 0.0
+        else:
+            z0, residual = symmetry_plane(fit)
         # the residual of a sparse observation is at least about half its spacing
         symmetric = residual <= cfg.symmetry_max_residual + 0.5 * observed
         # a clean mirror image (residual ≤ 0.5 % of the length) pins the plane; a rougher
