@@ -303,9 +303,11 @@ class PriorConfig(_Stage):
     fit_iterations: int = Field(20, ge=1, description="most least-squares evaluations of the body fit")
     min_confidence: float = Field(
         0.0, ge=0, le=1,
-        description="generate no point whose confidence (README: Completion) is below this: 0.1 keeps nothing "
-        "more than ~0.7 m from the evidence (tune split: generated P@5cm 0.62 -> 0.68 at the same F@5cm; real "
-        "cut ends: recall@1% 0.18 -> 0.14, their precision 0.08 -> 0.18)",
+        description="generate no point whose confidence (README: Completion) is below this: 0.4 keeps no body "
+        "sample more than ~0.14 (65 cm on a 4.6 m car) from the evidence, nor a point mirrored about a guessed "
+        "plane beyond ~0.15 (tune split, "
+        "2026-12-17: generated P@5cm 0.66 -> 0.72 at the same F@5cm; cut ends recall@1% 0.14 -> 0.06, cut sides "
+        "0.61 -> 0.53)",
     )
     seed: int = Field(0, description="random seed (sampling)")
 

@@ -282,12 +282,15 @@ def test_ghost_returns_are_left_out_of_the_fit_and_kept_in_the_output(garage_sce
 
 def test_confidence_ranks_generated_points_by_their_true_error(garage_vehicles):
     """Per vehicle, the generated points' confidence against their distance to the true
-    surface: rank-correlated (Spearman), and the confident half is the more precise."""
+    surface: rank-correlated (Spearman), the confident half the more precise, and the
+    confidence calibrated (in each fifth of the points by confidence, its mean within 0.15
+    of the share near the truth; the first calibration, mirrored points at 0.7 of body
+    samples, was off by 0.20)."""
     from scipy.stats import spearmanr
 
     from zvec_core.normalize import normalize
 
-    rhos, top, bottom = [], [], []
+    rhos, top, bottom, conf_all, near_all = [], [], [], [], []
     for pts, truth in garage_vehicles:
         can, t = normalize(pts)
         done = get_completer().complete(can, ground=t.ground_height(pts, np.array([0.0, 0.0, 1.0]), 0.0))
@@ -299,10 +302,20 @@ def test_confidence_ranks_generated_points_by_their_true_error(garage_vehicles):
         high = conf >= np.median(conf)
         top.append(np.mean(err[high] <= 0.05))
         bottom.append(np.mean(err[~high] <= 0.05))
+        conf_all.append(conf)
+        near_all.append(err <= 0.05)
+    # calibrated: a confidence is the share of such points within 5 cm of the true surface
+    # (README: Completion) — in each fifth of the points by confidence, the two agree
+    conf, near = np.concatenate(conf_all), np.concatenate(near_all)
+    fifths = np.array_split(np.argsort(conf), 5)
+    gaps = [abs(conf[f].mean() - near[f].mean()) for f in fifths]
     print(f"\nSpearman(confidence, -error): median {np.median(rhos):.2f}; precision@5cm "
-          f"confident half {np.mean(top):.2f}, other half {np.mean(bottom):.2f}")
+          f"confident half {np.mean(top):.2f}, other half {np.mean(bottom):.2f}; by fifths of confidence "
+          f"{[round(float(conf[f].mean()), 2) for f in fifths]} vs near "
+          f"{[round(float(near[f].mean()), 2) for f in fifths]}")
     assert len(rhos) >= 5 and np.median(rhos) > 0.3
     assert np.mean(top) > np.mean(bottom) + 0.15
+    assert max(gaps) < 0.15, gaps
 
 
 def test_a_view_cut_off_at_one_end_is_extended_there(garage_vehicles):

@@ -198,21 +198,36 @@ def end_face_plane(points: np.ndarray, *, depth: float = 0.004, min_points: int 
     return z0
 
 
-# confidence of a generated point: (share within 5 cm of the true surface next to the
-# evidence, distance in canonical units at which that share falls by e), per rule. From the
-# tune split's 158 garage vehicles (generated points against the true surface, binned by
-# distance to the nearest observed point): body samples 0.95 within 5 cm of the evidence,
-# 0.54 at 10–20 cm, 0.32 at 30–50 cm, 0.13 at 0.8–1.2 m; mirrored points about 0.7 of that
-_CONFIDENCE = {RULE_BODY: (0.95, 0.075), RULE_MIRROR: (0.7, 0.075)}
+# confidence of a generated point: the share of such points near the true surface, by the
+# rule that made it and its distance d (canonical units; 0.1 ≈ 46 cm on a 4.6 m car) to the
+# nearest observed point, linear between the knots (d, share) and constant beyond the last.
+# Measured on the tune split (2026-12-17): its 76 garage vehicles cut by their labels (within
+# 5 cm of the true surface) and 71 of them with an end, a ball or a side cut away as the
+# holes benchmark cuts (within 1 % of the length). Body samples: 0.90 at d < 0.02, 0.76 at
+# 0.02–0.05, 0.55 at 0.05–0.1, 0.36–0.41 at 0.1–0.2, 0.20–0.26 at 0.2–0.4, 0–0.14 beyond.
+# Mirrored points hardly depend on d: where the mirror search found the plane, 0.99 on the
+# garage vehicles at every d and 0.84–0.95 on the cut ones; where the crown gave it, 0.96
+# near the evidence and 0.62 at 0.2–0.4 (a plane a little off moves the far side more the
+# farther it is). A plane guessed from the width prior or the end faces gives them about
+# half that (0.13–0.93 by cut, 0.46 overall): :data:`_GUESSED_PLANE`.
+_CONFIDENCE = {
+    RULE_BODY: ((0.0, 0.92), (0.035, 0.76), (0.075, 0.55), (0.15, 0.38), (0.3, 0.22), (0.6, 0.05), (1.0, 0.0)),
+    RULE_MIRROR: ((0.0, 0.96), (0.075, 0.9), (0.15, 0.8), (0.3, 0.65), (0.6, 0.5)),
+}
+_GUESSED_PLANE = 0.5
 
 
-def point_confidence(distance: np.ndarray, rule: np.ndarray) -> np.ndarray:
-    """Confidence in [0, 1] of generated points from their distance (canonical units) to the
-    nearest observed point and the rule that made them: falls off exponentially."""
+def point_confidence(distance: np.ndarray, rule: np.ndarray, plane_found: bool = True) -> np.ndarray:
+    """Confidence in [0, 1) of generated points from their distance (canonical units) to the
+    nearest observed point and the rule that made them (:data:`_CONFIDENCE`); mirrored
+    points about a plane that was guessed (``plane_found`` False) have ``_GUESSED_PLANE`` of it."""
     out = np.zeros(len(distance))
-    for r, (near, reach) in _CONFIDENCE.items():
+    for r, knots in _CONFIDENCE.items():
         m = rule == r
-        out[m] = near * np.exp(-distance[m] / reach)
+        d, share = np.array(knots).T
+        out[m] = np.interp(distance[m], d, share)
+        if r == RULE_MIRROR and not plane_found:
+            out[m] *= _GUESSED_PLANE
     return out
 
 
@@ -360,7 +375,8 @@ class PriorCompleter:
         if len(keep) > cfg.max_points:
             keep = np.sort(np.random.default_rng(cfg.seed).choice(keep, cfg.max_points, replace=False))
         gen, rule = gen[keep], rule[keep]
-        conf = point_confidence(tree.query(gen, k=1)[0] if len(gen) else np.zeros(0), rule)
+        found = info.get("symmetry") in (None, "crown at the view's edge")
+        conf = point_confidence(tree.query(gen, k=1)[0] if len(gen) else np.zeros(0), rule, found)
         if cfg.min_confidence > 0:
             trusted = conf >= cfg.min_confidence
             gen, rule, conf = gen[trusted], rule[trusted], conf[trusted]
