@@ -140,15 +140,12 @@ class Sam3Segmenter:
         return torch
 
     def device_and_dtype(self):
-        torch = self._torch()
-        cfg = self.config
-        device = cfg.device
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        name = cfg.dtype
-        if name == "auto":
-            name = "bfloat16" if device.startswith("cuda") else "float32"
-        return torch.device(device), getattr(torch, name)
+        """(torch.device, torch.dtype): 'auto' is cuda (bfloat16) when torch sees a GPU, else
+        the CPU (float32)."""
+        from ..devices import resolve
+
+        return resolve(self._torch(), self.config.device, self.config.dtype, key="segment.sam3.device",
+                       gpu_dtype="bfloat16")
 
     def load(self):
         """Load (once) and return ``(model, processor)`` on the chosen device and dtype."""

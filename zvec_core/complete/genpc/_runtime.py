@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ...config import GenPCConfig
+from ...devices import resolve
 from ...errors import ModelUnavailableError, first_line
 
 HOW_TO_GET = ("run `zvec models fetch genpc` on a machine with internet (or copy the folders "
@@ -23,22 +24,10 @@ def torch_or_fail():
 
 def device_and_dtype(config: GenPCConfig):
     """(torch.device, torch.dtype) of ``config``; 'auto' refuses a machine without a GPU
-    (the real models take hours per vehicle on a CPU)."""
-    torch = torch_or_fail()
-    device = config.device
-    if device == "auto":
-        if not torch.cuda.is_available():
-            raise ModelUnavailableError(
-                "the genpc completer needs a GPU and torch sees none on this machine: run it on "
-                "the GPU pool (README: deployments), or set complete.genpc.device = 'cpu'")
-        device = "cuda"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ModelUnavailableError(f"complete.genpc.device is {device!r} but torch sees no GPU on "
-                                    "this machine")
-    name = config.dtype
-    if name == "auto":
-        name = "float16" if device.startswith("cuda") else "float32"
-    return torch.device(device), getattr(torch, name)
+    (the real models take hours per vehicle on a CPU) and takes float16 on a GPU."""
+    return resolve(torch_or_fail(), config.device, config.dtype, key="complete.genpc.device", gpu_dtype="float16",
+                   without_gpu="the genpc completer needs a GPU and torch sees none on this machine: run it on "
+                               "the GPU pool (README: deployments), or set complete.genpc.device = 'cpu'")
 
 
 def load_failed(what: str, model: str, exc: BaseException) -> ModelUnavailableError:
