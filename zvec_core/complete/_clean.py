@@ -34,7 +34,7 @@ def off_surface(points: np.ndarray, spacing: float, *, k: int = 16, off_plane: f
     n = len(points)
     if n <= k:
         return np.zeros(n, bool)
-    d, nb = (tree or cKDTree(points)).query(points, k=k + 1)
+    d, nb = (tree or cKDTree(points)).query(points, k=k + 1, workers=-1)
     d, nb = d[:, 1:], nb[:, 1:]  # the point itself is its own nearest neighbour
     normal, centre = pca_normals(points, nb)
     off = np.abs(np.einsum("ij,ij->i", points - centre, normal))

@@ -93,7 +93,7 @@ def symmetry_plane(points: np.ndarray, *, quantile: float = 50.0, margin: float 
         which, rows = np.nonzero(far)
         m = sample[rows].copy()
         m[:, 2] = 2 * z0s[which] - m[:, 2]
-        d, _ = tree.query(m, k=1, distance_upper_bound=cap)
+        d, _ = tree.query(m, k=1, distance_upper_bound=cap, workers=-1)
         d = np.minimum(d, cap)
         out = np.full(len(z0s), np.inf)
         bounds = np.r_[0, np.cumsum(far.sum(axis=1))]
@@ -237,7 +237,7 @@ def surface_normals(points: np.ndarray, which: np.ndarray | None = None, k: int 
     the smallest principal axis of each one's ``k`` nearest neighbours."""
     tree = tree or cKDTree(points)
     at = points if which is None else points[which]
-    _, nb = tree.query(at, k=min(k, len(points)))
+    _, nb = tree.query(at, k=min(k, len(points)), workers=-1)
     return pca_normals(points, nb)[0]
 
 
@@ -259,8 +259,8 @@ def conform(points: np.ndarray, skin: np.ndarray, anchors: np.ndarray, *, sigma:
     if len(points) == 0 or len(anchors) == 0 or len(skin) < 3:
         return points
     skin_tree = cKDTree(skin)
-    _, at = skin_tree.query(anchors, k=1)
-    _, own = skin_tree.query(points, k=1)
+    _, at = skin_tree.query(anchors, k=1, workers=-1)
+    _, own = skin_tree.query(points, k=1, workers=-1)
     used, inverse = np.unique(np.r_[at, own], return_inverse=True)
     normal = surface_normals(skin, used, tree=skin_tree)
     a_normal, p_normal = normal[inverse[:len(at)]], normal[inverse[len(at):]]
@@ -269,7 +269,7 @@ def conform(points: np.ndarray, skin: np.ndarray, anchors: np.ndarray, *, sigma:
     anchors, offset, a_normal = anchors[ok], offset[ok], a_normal[ok]
     if len(anchors) == 0:
         return points
-    d, idx = cKDTree(anchors).query(points, k=min(k, len(anchors)), distance_upper_bound=3 * sigma)
+    d, idx = cKDTree(anchors).query(points, k=min(k, len(anchors)), distance_upper_bound=3 * sigma, workers=-1)
     d, idx = d.reshape(len(points), -1), idx.reshape(len(points), -1)
     near = np.isfinite(d)
     idx = np.where(near, idx, 0)
@@ -347,13 +347,13 @@ class PriorCompleter:
         if cfg.symmetry:
             m = thin(fit, spacing)  # one mirrored point per generated-spacing voxel
             m[:, 2] = 2 * z0 - m[:, 2]
-            d, _ = tree.query(m, k=1, distance_upper_bound=cover)
+            d, _ = tree.query(m, k=1, distance_upper_bound=cover, workers=-1)
             mirrored = m[~np.isfinite(d)]
             generated.append(mirrored)
             rules.append(RULE_MIRROR)
         if body is not None:
             skin = body.sample(spacing)
-            d, _ = tree.query(skin, k=1, distance_upper_bound=cover)
+            d, _ = tree.query(skin, k=1, distance_upper_bound=cover, workers=-1)
             surf = skin[~np.isfinite(d)]
             if len(mirrored) and len(surf):
                 dm, _ = cKDTree(mirrored).query(surf, k=1, distance_upper_bound=cover)
@@ -376,7 +376,11 @@ class PriorCompleter:
             keep = np.sort(np.random.default_rng(cfg.seed).choice(keep, cfg.max_points, replace=False))
         gen, rule = gen[keep], rule[keep]
         found = info.get("symmetry") in (None, "crown at the view's edge")
-        conf = point_confidence(tree.query(gen, k=1)[0] if len(gen) else np.zeros(0), rule, found)
+        # beyond the tables' last knot the confidence no longer changes: a bounded query
+        # (unbounded, a point far from the evidence visits much of the tree)
+        reach = max(knots[-1][0] for knots in _CONFIDENCE.values())
+        dist = tree.query(gen, k=1, distance_upper_bound=reach, workers=-1)[0] if len(gen) else np.zeros(0)
+        conf = point_confidence(dist, rule, found)
         if cfg.min_confidence > 0:
             trusted = conf >= cfg.min_confidence
             gen, rule, conf = gen[trusted], rule[trusted], conf[trusted]
