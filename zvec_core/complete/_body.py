@@ -48,6 +48,10 @@ LENGTH_PER_WIDTH = 2.34
 # (Fiat 500 3.57 / 1.63 m, VW up! 3.60 / 1.64 m; only two-seaters such as the Smart
 # fortwo, 2.69 / 1.66 m, are shorter); the 20 real Waymo partials' observed extents 2.1–2.6
 MIN_LENGTH_PER_WIDTH = 2.0
+# the same proportion bound for a whole view, mirrors included (the body's width above has
+# none): no vehicle is wider for its length than the Smart fortwo, 2.69 m long and 1.66 m
+# wide, about 1.9 m across its mirrors (0.70)
+MAX_SPAN_PER_LENGTH = 0.7
 END_ZONE = 0.7  # |2u − 1| beyond which the ends taper and the underside rises
 SECTION_OFFSETS = (-0.02, 0.0, 0.02)  # neighbouring sections a distance looks into (Δx)
 # weight of the roof line's first differences (× √points): 0.05 flattened a van's steep

@@ -51,16 +51,16 @@ from scipy.spatial import cKDTree
 from ..config import PriorConfig
 from ..geometry import pca_normals
 from . import RULE_BODY, RULE_MIRROR, Completion
-from ._body import fit_body, thin, thin_index
+from ._body import MAX_SPAN_PER_LENGTH, fit_body, thin, thin_index
 from ._clean import off_surface
 
 # outer surface of a unit-length car in the canonical frame (sides, roof/hood, ends), ≈
 _SURFACE_AREA = 1.6
-# half a typical width per length (European cars 1.7–2.0 m wide at 3.8–5.4 m long)
+# half a typical width per length (European cars 1.7–2.0 m wide at 3.8–5.4 m long; the
+# body's own length prior, ``_body.LENGTH_PER_WIDTH``, is learnt from real scans instead).
+# The bounds on a vehicle's proportions are in :mod:`._body` (``MIN_LENGTH_PER_WIDTH``,
+# ``MAX_SPAN_PER_LENGTH``).
 _HALF_WIDTH_PER_LENGTH = 0.205
-# no vehicle is wider for its length, mirrors included: the Smart fortwo, 2.69 m long and
-# 1.66 m wide, is about 1.9 m across its mirrors (0.70)
-_MAX_WIDTH_PER_LENGTH = 0.7
 
 
 def observed_spacing(points: np.ndarray, k: int = 8, tree: cKDTree | None = None) -> float:
@@ -136,7 +136,7 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
     it stopped. None unless both edges and four in five strips have a roof, one edge's is
     within ``tol`` of the highest and the other edge's lies below it by more than ``2 tol``,
     and None when twice the view's width would be wider than a vehicle of its length can be
-    (``_MAX_WIDTH_PER_LENGTH``): the view is then of the whole width, its roof flat or a part
+    (``_body.MAX_SPAN_PER_LENGTH``): the view is then of the whole width, its roof flat or a part
     of it cut away (a hole at one shoulder leaves the roof highest at the other edge).
     On the tune split (garage vehicles, a side cut away as the holes benchmark cuts): need
     20 / 10 / 5 → recall@1 % of the cut side 0.53 / 0.61 / 0.65; at 5 and 10 no view of the
@@ -147,7 +147,7 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
     w = 0.02 * length
     lo, hi = np.percentile(z, [0.2, 99.8])
     nb = int((hi - lo) / max(w, 1e-9))
-    if nb < 5 or 2 * (hi - lo) > _MAX_WIDTH_PER_LENGTH * length:
+    if nb < 5 or 2 * (hi - lo) > MAX_SPAN_PER_LENGTH * length:
         return None
     need = max(need, int(0.002 * len(points)))
     edges = np.r_[lo, lo + w * (np.arange(1, nb) + 0.5 * ((hi - lo) / w - nb)), hi]
@@ -314,6 +314,9 @@ class PriorCompleter:
         spacing = max(spacing, math.sqrt(_SURFACE_AREA / cfg.max_points))
         cover = spacing if observed > 1.5 * spacing else max(cfg.coverage_radius, 1.5 * spacing)
         crown = crown_edge(fit) if cfg.crown_edge else None
+        # the plane was found (mirror search, crown), not guessed (end faces, width prior):
+        # its mirrored points' confidence depends on it
+        plane_found = True
         if crown is not None:
             info["symmetry"] = "crown at the view's edge"
             z0, residual = crown, 0.0
@@ -326,6 +329,7 @@ class PriorCompleter:
         z0_weight = 5.0 * min(1.0, (0.005 / max(residual, 1e-9)) ** 2)
         if not symmetric:
             by_ends = end_face_plane(fit) if cfg.end_faces else None
+            plane_found = False
             if by_ends is not None:
                 # held like a clean mirror image (the side views score the same with
                 # weights from 0.3 to 20)
@@ -375,12 +379,11 @@ class PriorCompleter:
         if len(keep) > cfg.max_points:
             keep = np.sort(np.random.default_rng(cfg.seed).choice(keep, cfg.max_points, replace=False))
         gen, rule = gen[keep], rule[keep]
-        found = info.get("symmetry") in (None, "crown at the view's edge")
         # beyond the tables' last knot the confidence no longer changes: a bounded query
         # (unbounded, a point far from the evidence visits much of the tree)
         reach = max(knots[-1][0] for knots in _CONFIDENCE.values())
         dist = tree.query(gen, k=1, distance_upper_bound=reach, workers=-1)[0] if len(gen) else np.zeros(0)
-        conf = point_confidence(dist, rule, found)
+        conf = point_confidence(dist, rule, plane_found)
         if cfg.min_confidence > 0:
             trusted = conf >= cfg.min_confidence
             gen, rule, conf = gen[trusted], rule[trusted], conf[trusted]
