@@ -314,3 +314,34 @@ def test_sam3_masks_of_one_vehicle_are_merged_by_the_classical_refinement(segmen
     areas = sorted(int(m.mask.sum()) for m in refined)
     assert areas == [36 * 88, 36 * 90]
     assert all(m.score == pytest.approx(0.9) and m.source == "sam3" for m in refined)
+
+
+def test_sam3_mask_of_a_nose_against_the_wall_loses_the_wall(segmented):
+    """A vehicle parked nose to the wall, answered by the model as one mask with the wall's
+    stretch beside its nose (the wall is elevated and touches it): the shared refinement
+    takes the wall out of the mask, as the classical backend takes it out before it labels —
+    the instance holds the car's pixels only; without the refinement it holds the wall's too."""
+    import dataclasses
+
+    from zvec_core.config import ClassicalSegmenterConfig, Sam3SegmenterConfig
+    from zvec_core.segment._sam3 import Sam3Segmenter
+
+    _, _, _, bev = segmented
+    h, w = bev.shape
+    assert w >= 300 and h >= 120
+    height = np.full(bev.shape, np.nan, np.float32)
+    height[100:104, 0:w] = 1.9  # a wall along the whole level, 20 cm thick
+    height[10:100, 40:76] = 1.5  # a 4.5 m × 1.8 m car, nose at the wall
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[10:104, 40:76] = (255, 0, 0)  # the model's mask: the car and the wall beside its nose
+    painted = dataclasses.replace(bev, rgb=rgb, height=height, body_count=None)
+    processor, model = _red_mask_standins()
+    cfg = Sam3SegmenterConfig(tile=256, overlap=64, min_area_px=1, device="cpu", dtype="float32")
+    raw = Sam3Segmenter(cfg, model=model, processor=processor).segment(painted)
+    assert len(raw) == 1 and raw[0].mask[100:104].any()
+    refined = Sam3Segmenter(cfg, model=model, processor=processor,
+                            refine=ClassicalSegmenterConfig()).segment(painted)
+    assert len(refined) == 1
+    m = refined[0].mask
+    assert not m[100:104].any()  # not one wall pixel
+    assert m[10:100, 40:76].all() and m.sum() == 90 * 36  # every car pixel, nothing else

@@ -53,8 +53,8 @@ class ClassicalSegmenter:
         cfg, res = self.config, bev.resolution
         height = np.nan_to_num(bev.height, nan=-np.inf)
         elevated = height >= cfg.min_height
-        walls = _long_thin(elevated, res, cfg)  # walls, pipes along walls
-        elevated &= ~(walls | _wall_lines(elevated, walls, height, res, cfg))
+        walls = wall_pixels(elevated, height, res, cfg)  # walls, pipes along walls
+        elevated &= ~walls
         pillars = _pillars(bev, res, cfg)  # columns from the floor up, beside a car
         elevated &= ~pillars
         r = int(round(cfg.close_radius / res))
@@ -88,20 +88,34 @@ class ClassicalSegmenter:
             for k, p in enumerate(pos):
                 markers[p] = len(peaks) + 1 + k
         pieces = watershed(-dist, markers, mask=fg).astype(np.int32)
-        return refine_labels(pieces, bev, cfg, pillars=pillars, elevated=elevated)
+        return refine_labels(pieces, bev, cfg, pillars=pillars, elevated=elevated, walls=walls)
+
+
+def wall_pixels(elevated: np.ndarray, height: np.ndarray, res: float, cfg: ClassicalSegmenterConfig,
+                ) -> np.ndarray:
+    """Pixels of walls (and pipes along them) in the elevated mask: long thin structures
+    (:func:`_long_thin`) and the stretches of their lines seen only between vehicles
+    (:func:`_wall_lines`). ``height``: the BEV height image, −inf where empty."""
+    walls = _long_thin(elevated, res, cfg)
+    return walls | _wall_lines(elevated, walls, height, res, cfg)
 
 
 def refine_labels(pieces: np.ndarray, bev: BEVImage, cfg: ClassicalSegmenterConfig, *,
-                  pillars: np.ndarray | None = None, elevated: np.ndarray | None = None) -> np.ndarray:
+                  pillars: np.ndarray | None = None, elevated: np.ndarray | None = None,
+                  walls: np.ndarray | None = None) -> np.ndarray:
     """What every backend does to its instance labels (H, W; 0 = none): pieces of one vehicle
     merged (:func:`_merge`: the watershed's cuts, a SAM 3 mask split at a tile seam or at a
     roofless waist), strays given to the neighbour their own returns join
     (:func:`_reassign_strays`), a lower body that two instances cut made one instance
-    (:func:`_unite_bodies`), pillars taken out (closing and hull filling, or a mask, must
-    not give a pillar to a car). ``pillars`` and ``elevated`` when the caller has them."""
+    (:func:`_unite_bodies`), pillars and walls taken out (closing and hull filling, or a
+    mask, must not give a pillar or the wall a nose touches to a car: :func:`wall_pixels`).
+    ``pillars``, ``elevated`` and ``walls`` when the caller has them."""
     res = bev.resolution
     if pillars is None:
         pillars = _pillars(bev, res, cfg)
+    if walls is None:
+        height = np.nan_to_num(bev.height, nan=-np.inf)
+        walls = wall_pixels(height >= cfg.min_height, height, res, cfg)
     labels = _merge(pieces, res, cfg)
     if cfg.reassign_strays or cfg.unite_bodies:
         if bev.body_count is not None:
@@ -113,7 +127,7 @@ def refine_labels(pieces: np.ndarray, bev: BEVImage, cfg: ClassicalSegmenterConf
             labels = _reassign_strays(labels, body)
         if cfg.unite_bodies:
             labels = _unite_bodies(labels, body, bev.count > 0, res)
-    labels[pillars] = 0
+    labels[pillars | walls] = 0
     return labels
 
 
