@@ -58,6 +58,11 @@ def segment_scene(g, keep: bool = False):
             if i.accepted]
     rows = [cleaned.index[i.indices] for i in inst]
     scores = instance_scores(rows, g.label, domain=cleaned.index)
+    # the two bounds on accepted instances: none narrower than 1.3 m (across: an
+    # end view's footprint length), none with more than 5 % background (label −1: walls,
+    # pillars, negatives; a vehicle's own ghost returns, −2, are not counted)
+    scores["narrow"] = sum((i.stats.length if i.stats.view == "end" else i.stats.width) < 1.3 for i in inst)
+    scores["background_heavy"] = sum(float(np.mean(g.label[r] == -1)) > 0.05 for r in rows)
     return (scores, inst, rows, rec.ground) if keep else scores
 
 
@@ -199,10 +204,13 @@ def main() -> None:
             tp, npred, ntruth = (sum(s[k] for s in ss) for k in ("tp", "n_predicted", "n_truth"))
             ious = [m[2] for s in ss for m in s["matches"]]
             row += [f"{tp / max(npred, 1):.3f} / {tp / max(ntruth, 1):.3f}",
-                    f"{np.mean(ious):.3f}" if ious else "—", f"{ntruth}"]
+                    f"{np.mean(ious):.3f}" if ious else "—", f"{ntruth}",
+                    f"{sum(s['narrow'] for s in ss)} / {sum(s['background_heavy'] for s in ss)} of {npred}"]
         rows.append(row)
     print(markdown_table(["scene family", "tune P / R", "tune mIoU", "tune vehicles",
-                          "report P / R", "report mIoU", "report vehicles"], rows))
+                          "tune accepted < 1.3 m wide / > 5 % background",
+                          "report P / R", "report mIoU", "report vehicles",
+                          "report accepted < 1.3 m wide / > 5 % background"], rows))
     if args.segmentation_only:
         return
     print("\n### Completion (prior, floor given) against the true surface, medians\n")

@@ -32,7 +32,7 @@ from zvec_core.synth.splits import split_scenes
 _CLASS_NAMES = {v: k for k, v in LEVEL_CLASSES.items()}
 
 
-def diagnose(g, settings: dict | None = None) -> tuple[list[dict], list[dict]]:
+def diagnose(g, settings: dict | None = None) -> tuple[list[dict], list[dict], dict]:
     cfg = SegmentConfig.model_validate({"classical": settings or {}})
     cleaned, rec = preprocess(g.cloud)
     bev = rasterize(cleaned.xyz, rec.ground, resolution=cfg.resolution)
@@ -98,7 +98,10 @@ def diagnose(g, settings: dict | None = None) -> tuple[list[dict], list[dict]]:
                                                  for c, n in zip(cls_ids, cls_n)},
                        "xy": [round(float(x), 1) for x in i.stats.center_xy], "length": round(i.stats.length, 2), "width": round(i.stats.width, 2),
                        "height": round(i.stats.height, 2), "background_points": bg, "points": size})
-    return vehicles, extras
+    accepted = [i for i in inst if i.accepted]
+    counts = {"accepted": len(accepted),
+              "background_heavy": sum(float(np.mean(label[i.indices] == -1)) > 0.05 for i in accepted)}
+    return vehicles, extras, counts
 
 
 def main() -> None:
@@ -120,6 +123,7 @@ def main() -> None:
                     help="classical segmenter settings to try, e.g. close_radius=0.1")
     args = ap.parse_args()
     why, kinds = Counter(), Counter()
+    heavy, accepted = 0, 0
     for scene in split_scenes(args.split, args.per_family, bays=args.bays):
         config = scene.config
         seed = config.seed + (60_000 if args.low_scanner and args.four_rows else 50_000 if args.low_scanner
@@ -133,7 +137,9 @@ def main() -> None:
         if args.four_rows:
             config = config.model_copy(update={"layout": "four_rows"})
         g = make_level(config)
-        vehicles, extras = diagnose(g, {k: float(v) for k, v in (a.split("=") for a in args.set)})
+        vehicles, extras, counts = diagnose(g, {k: float(v) for k, v in (a.split("=") for a in args.set)})
+        heavy += counts["background_heavy"]
+        accepted += counts["accepted"]
         c = Counter(v["why"] for v in vehicles)
         why.update(c)
         kinds.update(e["kind"] for e in extras)
@@ -146,6 +152,7 @@ def main() -> None:
                 print("    FP", e)
     print("all vehicles:", dict(why))
     print("accepted instances matching nothing:", dict(kinds))
+    print(f"accepted instances with more than 5 % background (label -1): {heavy} of {accepted}")
 
 
 if __name__ == "__main__":
