@@ -43,7 +43,7 @@ from zvec_core.synth._level import make_level
 from zvec_core.synth.splits import split_scenes
 
 from . import holes
-from ._util import markdown_table
+from ._util import background_heavy, markdown_table
 
 TAU = 0.05
 
@@ -59,10 +59,9 @@ def segment_scene(g, keep: bool = False):
     rows = [cleaned.index[i.indices] for i in inst]
     scores = instance_scores(rows, g.label, domain=cleaned.index)
     # the two bounds on accepted instances: none narrower than 1.3 m (across: an
-    # end view's footprint length), none with more than 5 % background (label −1: walls,
-    # pillars, negatives; a vehicle's own ghost returns, −2, are not counted)
+    # end view's footprint length), none with more than 5 % background
     scores["narrow"] = sum((i.stats.length if i.stats.view == "end" else i.stats.width) < 1.3 for i in inst)
-    scores["background_heavy"] = sum(float(np.mean(g.label[r] == -1)) > 0.05 for r in rows)
+    scores["background_heavy"] = background_heavy([g.label[r] for r in rows])
     return (scores, inst, rows, rec.ground) if keep else scores
 
 

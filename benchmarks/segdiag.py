@@ -28,6 +28,8 @@ from zvec_core.segment import get_segmenter
 from zvec_core.synth._level import LEVEL_CLASSES, make_level
 from zvec_core.synth.splits import split_scenes
 
+from ._util import background_heavy
+
 
 _CLASS_NAMES = {v: k for k, v in LEVEL_CLASSES.items()}
 
@@ -100,7 +102,7 @@ def diagnose(g, settings: dict | None = None) -> tuple[list[dict], list[dict], d
                        "height": round(i.stats.height, 2), "background_points": bg, "points": size})
     accepted = [i for i in inst if i.accepted]
     counts = {"accepted": len(accepted),
-              "background_heavy": sum(float(np.mean(label[i.indices] == -1)) > 0.05 for i in accepted)}
+              "background_heavy": background_heavy([label[i.indices] for i in accepted])}
     return vehicles, extras, counts
 
 

@@ -21,7 +21,7 @@ def smallest_eigenvector(cov: np.ndarray) -> np.ndarray:
     matrices ``cov`` (n, 3, 3), in closed form: the eigenvalue by the trigonometric
     solution of the characteristic cubic (O. K. Smith, "Eigenvalues of a symmetric 3 × 3
     matrix", Comm. ACM 4(4), 1961), the vector as the longest cross product of two rows of
-    cov − λI. About 10× ``np.linalg.eigh`` on 50 k matrices; matrices whose two smallest
+    cov − λI. About 4× ``np.linalg.eigh``'s speed on 50 k matrices (18 ms against 76 ms here); matrices whose two smallest
     eigenvalues (nearly) coincide — a line or a point, whose normal is undefined — and any
     the closed form cannot resolve go to ``eigh``."""
     a = np.asarray(cov, dtype=np.float64)
