@@ -35,10 +35,13 @@ _CLASS_NAMES = {v: k for k, v in LEVEL_CLASSES.items()}
 
 
 def diagnose(g, settings: dict | None = None) -> tuple[list[dict], list[dict], dict]:
-    cfg = SegmentConfig.model_validate({"classical": settings or {}})
+    settings = dict(settings or {})
+    filt = FilterConfig.model_validate({k[len("filter."):]: settings.pop(k) for k in list(settings)
+                                        if k.startswith("filter.")})
+    cfg = SegmentConfig.model_validate({"classical": settings})
     cleaned, rec = preprocess(g.cloud)
     bev = rasterize(cleaned.xyz, rec.ground, resolution=cfg.resolution)
-    inst = lift_and_filter(cleaned.xyz, bev, get_segmenter(cfg).segment(bev), rec.ground, FilterConfig())
+    inst = lift_and_filter(cleaned.xyz, bev, get_segmenter(cfg).segment(bev), rec.ground, filt)
     label = g.label[cleaned.index]
     specs = {v["id"]: v for v in g.vehicles}
     vehicles, extras = [], []
@@ -122,7 +125,8 @@ def main() -> None:
                     help="the tune scenes with other seeds and a scanner carried at 1.3–1.5 m (it never "
                     "sees a roof: cars are rings and U's); with --four-rows, in that layout: development sets")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="classical segmenter settings to try, e.g. close_radius=0.1")
+                    help="classical segmenter settings to try, e.g. close_radius=0.1; filter.KEY=VALUE for "
+                    "the filter's (FilterConfig), e.g. filter.end_view_min_depth=0.5")
     args = ap.parse_args()
     why, kinds = Counter(), Counter()
     heavy, accepted = 0, 0

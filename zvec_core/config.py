@@ -233,8 +233,17 @@ class FilterConfig(_Stage):
     end_view_min_depth: float = Field(
         0.9, ge=0, description="m; a vehicle seen at one end only (as wide as a vehicle, shallower "
         "than w_min) is kept from this depth on — its end face with the bonnet or rear window "
-        "behind it; shallower it is an end face alone or part of a vehicle found elsewhere. Kept "
+        "behind it; shallower it is an end face only or part of a vehicle found elsewhere, unless it "
+        "stands alone (end_view_alone_min_depth). Kept "
         "as measured: its length is unknown, so nothing is generated")
+    end_view_alone_min_depth: float = Field(
+        0.5, ge=0, description="m; an end view shallower than end_view_min_depth is kept from this depth on "
+        "when it stands alone: no other piece within end_view_alone_gap in front of or behind it (a "
+        "part of a vehicle found in another piece has that piece right behind it; a vehicle whose end "
+        "alone the aisle saw has nothing there)")
+    end_view_alone_gap: float = Field(
+        1.5, ge=0, description="m; how far in front of and behind a shallow end view another piece's "
+        "returns make it part of a vehicle rather than one alone")
     max_aspect: float = Field(
         4.0, gt=1, description="longest allowed length / width (ours; a 6 m × 2.1 m van is 2.9)")
     elevated_height: float = Field(0.5, ge=0, description="m; a point is 'elevated' above this height")

@@ -163,6 +163,56 @@ def is_end_view(stats: InstanceStats, config: FilterConfig) -> bool:
             and c.w_min <= stats.length <= c.w_max)
 
 
+# the widest end face alone: a vehicle's body without its mirrors is at most about 2.1 m
+# wide (Ford Transit 2.06 m, Mercedes Sprinter 2.02 m); the shallow pieces 2.4 m across on
+# the development sets were parts of a vehicle seen along its side
+_END_FACE_MAX_ACROSS = 2.2
+# the least share of its footprint's 10 cm cells an end view alone occupies: 0.54–0.92 for
+# the vehicles it found on the development sets (``_alone_end_view``), 0.49 for the part
+# of a van it also took, about a quarter for a corner of two walls
+_END_FACE_MIN_FILL = 0.5
+_FILL_CELL = 0.1
+
+
+def _alone_end_view(xyz: np.ndarray, rot: np.ndarray, items: list, k: int, config: FilterConfig) -> bool:
+    """Whether piece ``k`` of ``items`` ((indices, score, stats)) is a vehicle seen at one
+    end only that is shallower than ``end_view_min_depth`` but stands alone: as wide as a
+    vehicle across, at least ``end_view_alone_min_depth`` deep, and no other piece's returns
+    within ``end_view_alone_gap`` in front of or behind it (across its middle half). A
+    piece of a vehicle found in another piece has that piece right behind it; the end that
+    alone the aisle saw of a vehicle (a low scanner, neighbours hiding its sides) has
+    nothing there. On the development sets (``benchmarks.segdiag`` on the tune seeds with the
+    tight gaps, the four-row layout and a low scanner, and their pairs), accepting every end
+    view from 0.5 m deep found 6 vehicles more and 5 parts of vehicles found elsewhere;
+    asking that it stand alone within 1.5 m and be at most ``_END_FACE_MAX_ACROSS`` across,
+    5 vehicles more and 1 part (a van's, 0.7 m deep, low scanner); and that it fill half its
+    footprint (``_END_FACE_MIN_FILL``), the same 5 and no part; tune, ``--tight`` and
+    ``--four-rows`` unchanged."""
+    c = config
+    idx, _, stats = items[k]
+    if not (c.end_view_alone_min_depth <= stats.width < c.end_view_min_depth
+            and c.w_min <= stats.length <= _END_FACE_MAX_ACROSS):
+        return False
+    a = np.radians(stats.yaw_deg)
+    across, depth = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
+    centre = np.asarray(stats.center_xy)
+    reach = stats.width / 2 + c.end_view_alone_gap
+    for j, (other, _, near_stats) in enumerate(items):
+        if j == k or (np.hypot(*(np.asarray(near_stats.center_xy) - centre))
+                      > (near_stats.length + stats.length) / 2 + reach):
+            continue  # (its footprint is out of reach)
+        q = xyz[other] @ rot - centre
+        near = (np.abs(q @ across) < stats.length / 4) & (np.abs(q @ depth) < reach)
+        if np.count_nonzero(near) >= 20:
+            return False
+    # and it fills its footprint (the end face with the bonnet or boot lid behind it, seen
+    # from above): two stretches of wall meeting at a corner, left by the wall pass, are two
+    # lines in theirs
+    q = xyz[idx] @ rot - centre
+    cells = np.unique(np.floor(np.c_[q @ across, q @ depth] / _FILL_CELL).astype(np.int64), axis=0)
+    return len(cells) * _FILL_CELL ** 2 >= _END_FACE_MIN_FILL * stats.length * stats.width
+
+
 def check(stats: InstanceStats, config: FilterConfig) -> str | None:
     """None if the instance passes Eq. 2 (+ l_min and our width and shape bounds), else why
     not (first failure). A vehicle seen at one end only (:func:`is_end_view`) passes."""
@@ -177,11 +227,11 @@ def check(stats: InstanceStats, config: FilterConfig) -> str | None:
         return f"length {stats.length:.2f} m > l_max {c.l_max:g} m"
     if stats.length < c.l_min:
         return f"length {stats.length:.2f} m < l_min {c.l_min:g} m"
-    if stats.width < c.w_min and not is_end_view(stats, c):
+    if stats.width < c.w_min and stats.view != "end" and not is_end_view(stats, c):
         if stats.width >= 0.5 and c.w_min <= stats.length <= c.w_max:  # as wide as a car, shallow
             return (f"width {stats.width:.2f} m < w_min {c.w_min:g} m (as wide as a vehicle but "
                     f"{stats.width:.2f} m deep, under end_view_min_depth {c.end_view_min_depth:g} m: "
-                    "an end face alone or part of a vehicle)")
+                    "not an end view alone (end_view_alone_*): part of a vehicle or an end face only)")
         return f"width {stats.width:.2f} m < w_min {c.w_min:g} m (not vehicle-shaped: a side, a wall, a row of small things)"
     if stats.width > c.w_max:
         return f"width {stats.width:.2f} m > w_max {c.w_max:g} m (wider than one vehicle)"
@@ -215,7 +265,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     split.sort(key=lambda t: -len(t[0]))
     out = []
     for k, (idx, score, stats) in enumerate(split):
-        if is_end_view(stats, config):
+        if is_end_view(stats, config) or _alone_end_view(xyz, rot, split, k, config):
             stats.view = "end"
         reason = check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config, stats.yaw_deg,
                                                               stats.height)

@@ -44,10 +44,10 @@ REASONS = [
     (dict(width=0.9, length=2.0), None, None),
     (dict(width=0.89, length=2.0), None,
      "width 0.89 m < w_min 1.3 m (as wide as a vehicle but 0.89 m deep, under end_view_min_depth 0.9 m: "
-     "an end face alone or part of a vehicle)"),
+     "not an end view alone (end_view_alone_*): part of a vehicle or an end face only)"),
     (dict(width=0.5, length=1.5), None,
      "width 0.50 m < w_min 1.3 m (as wide as a vehicle but 0.50 m deep, under end_view_min_depth 0.9 m: "
-     "an end face alone or part of a vehicle)"),
+     "not an end view alone (end_view_alone_*): part of a vehicle or an end face only)"),
     (dict(width=0.49, length=2.0), None,
      "width 0.49 m < w_min 1.3 m (not vehicle-shaped: a side, a wall, a row of small things)"),
     (dict(width=1.0, length=2.71), None,
@@ -55,7 +55,7 @@ REASONS = [
     (dict(width=1.0, length=2.7), None, None),
     (dict(width=1.0, length=2.0), dict(end_view_min_depth=1.05),
      "width 1.00 m < w_min 1.3 m (as wide as a vehicle but 1.00 m deep, under end_view_min_depth 1.05 m: "
-     "an end face alone or part of a vehicle)"),
+     "not an end view alone (end_view_alone_*): part of a vehicle or an end face only)"),
     (dict(width=2.71), None, "width 2.71 m > w_max 2.7 m (wider than one vehicle)"),
     (dict(width=2.7), None, None),
     (dict(length=6.0, width=1.4), dict(max_aspect=4.0), "length / width 4.3 > 4"),
@@ -499,3 +499,33 @@ def test_part_across_row_parts_two_neighbours_where_their_lower_bodies_leave_a_g
     # no whole vehicle anywhere: no row to part across
     alone = [(idx, sc, stt) for idx, sc, stt in items if (owner[idx] >= 3).all()]
     assert len(_part_across_row(xyz, alone, ground, rot, CFG)) == len(alone)
+
+
+def test_a_shallow_end_view_is_a_vehicle_only_when_it_stands_alone(rng):
+    """A vehicle whose end alone the aisle saw (0.6 m deep; a low scanner, its neighbours
+    hiding its sides) is an end view; the same piece with another piece 1 m behind it is
+    part of a vehicle found there; too shallow, or wider across than any vehicle's end
+    face, it is not one. Neighbours beside it (across) do not count."""
+    from zvec_core.bev import leveling_rotation
+    from zvec_core.instances import _alone_end_view
+
+    clouds = [
+        _box_points(rng, 0.0, 1.8, 0.0, 0.6, 1500),  # the lone end face, neighbours beside it
+        _box_points(rng, -2.3, -0.5, 0.0, 4.5, 4000), _box_points(rng, 2.3, 4.1, 0.0, 4.5, 4000),
+        _box_points(rng, 10.0, 11.8, 0.0, 0.6, 1500),  # an end face with the rest 1 m behind
+        _box_points(rng, 10.0, 11.8, 1.6, 4.0, 3000),
+        _box_points(rng, 20.0, 21.8, 0.0, 0.4, 1500),  # too shallow
+        _box_points(rng, 30.0, 32.5, 0.0, 0.6, 1500),  # 2.5 m across: no vehicle's end face
+    ]
+    xyz = np.concatenate(clouds)
+    owner = np.repeat(np.arange(len(clouds)), [len(c) for c in clouds])
+    ground = Plane(normal=(0.0, 0.0, 1.0), d=0.0, inliers=0, rmse=0.0)
+    rot = leveling_rotation(ground.normal)[:2].T
+    items = [(np.flatnonzero(owner == k), 1.0, instance_stats(xyz[owner == k], ground, CFG))
+             for k in range(len(clouds))]
+    alone = [_alone_end_view(xyz, rot, items, k, CFG) for k in range(len(items))]
+    assert alone == [True, False, False, False, False, False, False]
+    lone = items[0][2]
+    assert "end_view_min_depth" in check(lone, CFG)  # shallower than an end view on its own
+    lone.view = "end"
+    assert check(lone, CFG) is None

@@ -222,8 +222,9 @@ def test_a_van_whose_roof_was_not_seen_is_one_instance(sides):
 def test_a_car_seen_only_at_one_end_is_kept_as_an_end_view(rng):
     """The end of a car (2.0 m across) and 1.1 m of its bonnet: a vehicle, its length
     unknown — accepted as an end view (kept as measured, nothing generated; the flow test
-    checks that), its confidence halved. Shallower than 0.9 m it is an end face alone or
-    part of a vehicle found in another piece, and is rejected saying so; one side of a car
+    checks that), its confidence halved. Shallower than 0.9 m it is an end face only or
+    part of a vehicle found in another piece, and is rejected saying so, unless it stands
+    alone (the next test); one side of a car
     is not vehicle-shaped."""
     from zvec_core.instances import is_end_view
 
@@ -247,6 +248,30 @@ def test_a_car_seen_only_at_one_end_is_kept_as_an_end_view(rng):
     assert not is_end_view(instance_stats(side, FLAT, cfg), cfg)
     wide = np.c_[rng.random((5000, 2)) * [1.1, 2.9], 0.3 + rng.random(5000) * 1.2]  # two ends side by side
     assert not is_end_view(instance_stats(wide, FLAT, cfg), cfg)
+
+
+def test_a_car_whose_end_alone_the_aisle_saw_is_kept_and_a_part_of_one_is_not(rng):
+    """A low scanner in the aisle sees 0.7 m of a car's end (1.8 m across), nothing behind
+    it: an end view, accepted. The same end with the rest of its car seen 1 m behind it
+    (a piece of its own) is part of that car and is rejected."""
+    cfg = FilterConfig()
+
+    def scene(with_rest: bool):
+        end = np.c_[rng.random((4000, 2)) * [0.7, 1.8] + 3.0, 0.3 + rng.random(4000) * 1.2]
+        parts = [end, np.c_[rng.random((20000, 2)) * 9.0, rng.normal(0, 0.005, 20000)]]
+        if with_rest:
+            parts.append(np.c_[rng.random((6000, 2)) * [2.8, 1.8] + [4.7, 3.0], 0.3 + rng.random(6000) * 1.2])
+        xyz = np.concatenate(parts)
+        bev = rasterize(xyz, FLAT, resolution=SegmentConfig().resolution)
+        return lift_and_filter(xyz, bev, get_segmenter().segment(bev), FLAT, cfg)
+
+    alone = scene(False)
+    kept = [i for i in alone if i.accepted]
+    assert len(kept) == 1 and kept[0].stats.view == "end"
+    assert kept[0].stats.width == pytest.approx(0.7, abs=0.1)
+    with_rest = scene(True)
+    ends = [i for i in with_rest if abs(i.stats.width - 0.7) < 0.1 and abs(i.stats.length - 1.8) < 0.1]
+    assert len(ends) == 1 and not ends[0].accepted and "end_view_min_depth" in ends[0].reason
 
 
 def _box_points(rng, n, lo, hi):
