@@ -271,7 +271,62 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
                                                               stats.height)
         out.append(Instance(k, idx, float(score), stats, reason is None, reason,
                             vehicle_confidence(stats, config)))
+    _refuse_overlapping(out)
     return out
+
+
+# the largest share of an accepted instance's footprint that may lie in larger accepted
+# ones': parked vehicles do not overlap (true neighbours' rectangles share up to a quarter on
+# the development sets)
+_MAX_OVERLAP = 0.3
+# ... and that holds fewer returns per square metre than this share of the larger one's: a
+# true vehicle beside an instance that took two (oversized) keeps its own density
+_OVERLAP_DENSITY = 0.5
+
+
+def _refuse_overlapping(instances: list[Instance]) -> None:
+    """Reject (in place) an accepted instance whose footprint lies for more than
+    ``_MAX_OVERLAP`` of its area inside larger accepted instances' footprints and that holds
+    fewer returns per square metre than ``_OVERLAP_DENSITY`` of each of theirs: the sparse far
+    ends of two neighbours seen from the aisle, taken together as one tilted piece across
+    their footprints. On the development sets (``benchmarks.segdiag``: tune seeds, with the
+    tight gaps, the four-row layout, a low scanner and their pairs) this refused 3 false
+    instances (two of background, one part of a vehicle found in another instance) and no
+    vehicle; without the density condition it also refused 2 true vehicles beside an
+    instance that had taken two, and at a fifth of the footprint instead of 0.3, 2 sparse
+    true vehicles beside dense ones. (A 0.29 overlap — a piece of two vehicles' far ends at
+    a third of their density — is still accepted.)"""
+    def frame(st: InstanceStats) -> tuple[np.ndarray, np.ndarray]:
+        a = np.radians(st.yaw_deg)
+        return np.asarray(st.center_xy), np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+
+    kept = []
+    for inst in sorted((i for i in instances if i.accepted), key=lambda i: -i.stats.n_points):
+        st = inst.stats
+        centre, axes = frame(st)
+        u = np.arange(-st.length / 2, st.length / 2, _FILL_CELL) + _FILL_CELL / 2
+        v = np.arange(-st.width / 2, st.width / 2, _FILL_CELL) + _FILL_CELL / 2
+        cells = centre + np.stack(np.meshgrid(u, v), -1).reshape(-1, 2) @ axes  # its footprint
+        covered = np.zeros(len(cells), bool)
+        density = st.n_points / max(st.length * st.width, 1e-9)
+        denser, over = True, []
+        for other in kept:
+            o = other.stats
+            c, ax = frame(o)
+            if np.hypot(*(c - centre)) > (st.length + o.length) / 2:
+                continue  # (out of reach)
+            local = np.abs((cells - c) @ ax.T)
+            inside = (local[:, 0] <= o.length / 2) & (local[:, 1] <= o.width / 2)
+            if inside.mean() > 0.05:
+                covered |= inside
+                over.append(other.id)
+                denser &= density >= _OVERLAP_DENSITY * o.n_points / max(o.length * o.width, 1e-9)
+        if len(cells) and covered.mean() > _MAX_OVERLAP and not denser:
+            inst.accepted = False
+            inst.reason = (f"{covered.mean():.0%} of its footprint inside instance(s) "
+                           f"{', '.join(map(str, over))} (vehicles do not overlap), at a fraction of their density")
+        else:
+            kept.append(inst)
 
 
 # the tallest of the small things side by side: touring motorcycles with their screens up

@@ -529,3 +529,37 @@ def test_a_shallow_end_view_is_a_vehicle_only_when_it_stands_alone(rng):
     assert "end_view_min_depth" in check(lone, CFG)  # shallower than an end view on its own
     lone.view = "end"
     assert check(lone, CFG) is None
+
+
+def test_a_sparse_piece_across_two_denser_vehicles_is_refused_and_a_true_neighbour_is_not(rng):
+    """Parked vehicles do not overlap: a sparse piece (the far ends of two neighbours seen
+    from the aisle) lying over a third of its footprint inside the two denser vehicles'
+    is refused, saying so. A vehicle as dense as an oversized instance beside it (one that
+    took two) is kept however much they overlap, and so is a sparse piece that hardly
+    overlaps anything."""
+    from zvec_core.instances import Instance, _refuse_overlapping
+
+    ground = Plane(normal=(0.0, 0.0, 1.0), d=0.0, inliers=0, rmse=0.0)
+
+    def inst(k, pts):
+        st = instance_stats(pts, ground, CFG)
+        return Instance(k, np.arange(len(pts)), 1.0, st, True, None)
+
+    a = inst(0, _box_points(rng, 0.0, 1.8, 0.0, 3.0, 6000))
+    b = inst(1, _box_points(rng, 2.1, 3.9, 0.0, 3.0, 6000))
+    # a tilted sparse piece over both cars' far ends and beyond them
+    t = rng.uniform(0, 1, (600, 2))
+    u, v = t[:, 0] * 3.3 - 1.65, t[:, 1] * 1.4 - 0.7
+    ang = np.radians(25.0)
+    far = np.c_[1.95 + u * np.cos(ang) - v * np.sin(ang), 2.7 + u * np.sin(ang) + v * np.cos(ang),
+                rng.uniform(0.3, 1.5, 600)]
+    piece = inst(2, far)
+    lone = inst(3, _box_points(rng, 10.0, 11.8, 0.0, 3.0, 400))  # sparse, overlapping nothing
+    _refuse_overlapping([a, b, piece, lone])
+    assert a.accepted and b.accepted and lone.accepted
+    assert not piece.accepted and "footprint inside instance(s) 0, 1" in piece.reason, piece.reason
+
+    two = inst(0, _box_points(rng, 0.0, 4.0, 0.0, 4.5, 20000))  # an instance that took two
+    true = inst(1, _box_points(rng, 2.2, 4.0, 0.5, 4.5, 6000))  # a car as dense, inside it
+    _refuse_overlapping([two, true])
+    assert two.accepted and true.accepted
