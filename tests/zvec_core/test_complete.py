@@ -64,6 +64,11 @@ def test_a_view_cut_off_across_the_roof_takes_its_plane_at_the_crown(rng):
     wide = half * [1.0, 1.0, 2.2] + [0.0, 0.0, -1.2 * body.z0]
     assert np.ptp(wide[:, 2]) > 0.4 * np.ptp(wide[:, 0])
     assert crown_edge(wide) is None
+    # the half seen only along half the length (the far side of a real partial): twice its
+    # width is wider than a vehicle that long, not than one that high — still half a car
+    short = half[half[:, 0] > np.median(half[:, 0])]
+    assert 2 * np.ptp(short[:, 2]) > 0.7 * np.ptp(short[:, 0])
+    assert crown_edge(short) == pytest.approx(body.z0, abs=0.01)
     cut = pts[pts[:, 2] > body.z0]
     tau = 0.01
     for crown in (False, True):

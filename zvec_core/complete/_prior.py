@@ -121,6 +121,11 @@ def _width_prior_plane(points: np.ndarray) -> float:
     return float(lo + half) if near_lo >= near_hi else float(hi - half)
 
 
+# no vehicle is wider than 1.5 × its height (a low sports car: 1.9 m / 1.25 m; saloons
+# 1.2–1.3, SUVs and vans 1.0–1.1)
+_MAX_SPAN_PER_HEIGHT = 1.5
+
+
 def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> float | None:
     """z of the edge where the view stops across the roof at its full height, or None.
 
@@ -147,7 +152,8 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
     w = 0.02 * length
     lo, hi = np.percentile(z, [0.2, 99.8])
     nb = int((hi - lo) / max(w, 1e-9))
-    if nb < 5 or 2 * (hi - lo) > MAX_SPAN_PER_LENGTH * length:
+    y_lo, y_hi = np.percentile(y, [0.5, 99.5])
+    if nb < 5 or (2 * (hi - lo) > MAX_SPAN_PER_LENGTH * length and 2 * (hi - lo) > _MAX_SPAN_PER_HEIGHT * (y_hi - y_lo)):
         return None
     need = max(need, int(0.002 * len(points)))
     edges = np.r_[lo, lo + w * (np.arange(1, nb) + 0.5 * ((hi - lo) / w - nb)), hi]
