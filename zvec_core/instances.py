@@ -174,6 +174,10 @@ _END_FACE_MIN_FILL = 0.5
 _FILL_CELL = 0.1
 
 
+def _diagonal(stats: InstanceStats) -> float:
+    return float(np.hypot(stats.length, stats.width))
+
+
 def _alone_end_view(xyz: np.ndarray, rot: np.ndarray, items: list, k: int, config: FilterConfig) -> bool:
     """Whether piece ``k`` of ``items`` ((indices, score, stats)) is a vehicle seen at one
     end only that is shallower than ``end_view_min_depth`` but stands alone: as wide as a
@@ -199,7 +203,7 @@ def _alone_end_view(xyz: np.ndarray, rot: np.ndarray, items: list, k: int, confi
     reach = stats.width / 2 + c.end_view_alone_gap
     for j, (other, _, near_stats) in enumerate(items):
         if j == k or (np.hypot(*(np.asarray(near_stats.center_xy) - centre))
-                      > (near_stats.length + stats.length) / 2 + reach):
+                      > (_diagonal(near_stats) + _diagonal(stats)) / 2 + reach):
             continue  # (its footprint is out of reach)
         q = xyz[other] @ rot - centre
         near = (np.abs(q @ across) < stats.length / 4) & (np.abs(q @ depth) < reach)
@@ -279,7 +283,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
 # ones': parked vehicles do not overlap (true neighbours' rectangles share up to a quarter on
 # the development sets)
 _MAX_OVERLAP = 0.3
-# ... and that holds fewer returns per square metre than this share of the larger one's: a
+# ... and that holds fewer returns per square metre than this share of one of theirs: a
 # true vehicle beside an instance that took two (oversized) keeps its own density
 _OVERLAP_DENSITY = 0.5
 
@@ -287,7 +291,7 @@ _OVERLAP_DENSITY = 0.5
 def _refuse_overlapping(instances: list[Instance]) -> None:
     """Reject (in place) an accepted instance whose footprint lies for more than
     ``_MAX_OVERLAP`` of its area inside larger accepted instances' footprints and that holds
-    fewer returns per square metre than ``_OVERLAP_DENSITY`` of each of theirs: the sparse far
+    fewer returns per square metre than ``_OVERLAP_DENSITY`` of one of theirs: the sparse far
     ends of two neighbours seen from the aisle, taken together as one tilted piece across
     their footprints. On the development sets (``benchmarks.segdiag``: tune seeds, with the
     tight gaps, the four-row layout, a low scanner and their pairs) this refused 3 false
@@ -313,7 +317,7 @@ def _refuse_overlapping(instances: list[Instance]) -> None:
         for other in kept:
             o = other.stats
             c, ax = frame(o)
-            if np.hypot(*(c - centre)) > (st.length + o.length) / 2:
+            if np.hypot(*(c - centre)) > (_diagonal(st) + _diagonal(o)) / 2:
                 continue  # (out of reach)
             local = np.abs((cells - c) @ ax.T)
             inside = (local[:, 0] <= o.length / 2) & (local[:, 1] <= o.width / 2)
