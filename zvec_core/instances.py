@@ -178,6 +178,13 @@ def _diagonal(stats: InstanceStats) -> float:
     return float(np.hypot(stats.length, stats.width))
 
 
+def _frame(stats: InstanceStats) -> tuple[np.ndarray, np.ndarray]:
+    """(centre, axes) of an instance's footprint rectangle: rows of ``axes`` along its
+    length and across it (levelled frame)."""
+    a = np.radians(stats.yaw_deg)
+    return np.asarray(stats.center_xy), np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+
+
 def _alone_end_view(xyz: np.ndarray, rot: np.ndarray, items: list, k: int, config: FilterConfig) -> bool:
     """Whether piece ``k`` of ``items`` ((indices, score, stats)) is a vehicle seen at one
     end only that is shallower than ``end_view_min_depth`` but stands alone: as wide as a
@@ -197,9 +204,7 @@ def _alone_end_view(xyz: np.ndarray, rot: np.ndarray, items: list, k: int, confi
     if not (c.end_view_alone_min_depth <= stats.width < c.end_view_min_depth
             and c.w_min <= stats.length <= _END_FACE_MAX_ACROSS):
         return False
-    a = np.radians(stats.yaw_deg)
-    across, depth = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
-    centre = np.asarray(stats.center_xy)
+    centre, (across, depth) = _frame(stats)
     reach = stats.width / 2 + c.end_view_alone_gap
     for j, (other, _, near_stats) in enumerate(items):
         if j == k or (np.hypot(*(np.asarray(near_stats.center_xy) - centre))
@@ -300,14 +305,10 @@ def _refuse_overlapping(instances: list[Instance]) -> None:
     instance that had taken two, and at a fifth of the footprint instead of 0.3, 2 sparse
     true vehicles beside dense ones. (A 0.29 overlap — a piece of two vehicles' far ends at
     a third of their density — is still accepted.)"""
-    def frame(st: InstanceStats) -> tuple[np.ndarray, np.ndarray]:
-        a = np.radians(st.yaw_deg)
-        return np.asarray(st.center_xy), np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
-
     kept = []
     for inst in sorted((i for i in instances if i.accepted), key=lambda i: -i.stats.n_points):
         st = inst.stats
-        centre, axes = frame(st)
+        centre, axes = _frame(st)
         u = np.arange(-st.length / 2, st.length / 2, _FILL_CELL) + _FILL_CELL / 2
         v = np.arange(-st.width / 2, st.width / 2, _FILL_CELL) + _FILL_CELL / 2
         cells = centre + np.stack(np.meshgrid(u, v), -1).reshape(-1, 2) @ axes  # its footprint
@@ -316,7 +317,7 @@ def _refuse_overlapping(instances: list[Instance]) -> None:
         denser, over = True, []
         for other in kept:
             o = other.stats
-            c, ax = frame(o)
+            c, ax = _frame(o)
             if np.hypot(*(c - centre)) > (_diagonal(st) + _diagonal(o)) / 2:
                 continue  # (out of reach)
             local = np.abs((cells - c) @ ax.T)
