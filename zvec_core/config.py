@@ -230,6 +230,10 @@ class FilterConfig(_Stage):
     row_gap: float = Field(
         0.1, ge=0, description="m; a piece whose lower body (returns at 0.3–0.85 m) leaves an empty gap "
         "this wide across the row is two neighbours and is parted there (0 = never)")
+    detach_voxel: float = Field(
+        0.08, ge=0, description="m; an accepted instance's connected parts (voxels this size) that are lower "
+        "than its vehicle and mostly outside its footprint — a pallet, a trolley, a motorcycle or a low wall "
+        "joined to it in the BEV — go back to the background (0 = never)")
     end_view_min_depth: float = Field(
         0.9, ge=0, description="m; a vehicle seen at one end only (as wide as a vehicle, shallower "
         "than w_min) is kept from this depth on — its end face with the bonnet or rear window "

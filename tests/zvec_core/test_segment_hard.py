@@ -11,7 +11,7 @@ from zvec_core.bev import rasterize
 from zvec_core.config import FilterConfig, SegmentConfig
 from zvec_core.instances import check, instance_stats, lift_and_filter, vehicle_confidence
 from zvec_core.preprocess import Plane, preprocess
-from zvec_core.segment import get_segmenter
+from zvec_core.segment import InstanceMask, get_segmenter
 from zvec_core.synth._level import LEVEL_CLASSES, LevelConfig, make_level
 
 FLAT = Plane(normal=(0.0, 0.0, 1.0), d=0.0, inliers=0, rmse=0.0)
@@ -479,3 +479,77 @@ def test_middle_row_vehicles_seen_from_both_aisles_are_one_instance_each():
         matched.add(best)
     middle = {v["id"] for v in g.vehicles if v["row"].startswith("mid") and size[v["id"]] >= 300}
     assert len(middle) == 12 and middle <= matched, sorted(middle - matched)
+
+
+def _segment_with(g, filt: FilterConfig):
+    cleaned, rec = preprocess(g.cloud)
+    bev = rasterize(cleaned.xyz, rec.ground, resolution=SegmentConfig().resolution)
+    return cleaned, lift_and_filter(cleaned.xyz, bev, get_segmenter().segment(bev), rec.ground, filt)
+
+
+def test_a_pallet_the_bev_joined_to_a_car_goes_back_to_the_background():
+    """A tune level (the sparse family's): a pallet 0.2 m off a car's corner, joined to it
+    in the BEV — 384 pallet points in the car's instance (18 %), its footprint tilted 37°
+    to take both. Its own part in 3D, lower than the car and outside its footprint, goes
+    back to the background; the car's instance is the car, square to its bay."""
+    from zvec_core.synth.splits import split_scenes
+
+    scene = next(s for s in split_scenes("tune", 1, bays=8) if s.family == "sparse")
+    g = make_level(scene.config)
+    pallet = LEVEL_CLASSES["pallet"]
+
+    def car_and_pallet(filt):
+        cleaned, inst = _segment_with(g, filt)
+        label, cls = g.label[cleaned.index], g.cls[cleaned.index]
+        car = next(i for i in inst if i.accepted and np.mean(label[i.indices] == 0) > 0.5)
+        in_any = sum(np.count_nonzero(cls[i.indices] == pallet) for i in inst if i.accepted)
+        return car, np.count_nonzero(cls[car.indices] == pallet), in_any, label, cls
+
+    car, held, _, _, _ = car_and_pallet(FilterConfig(detach_voxel=0))
+    assert held > 300  # the failure, without the rule
+    car, held, in_any, label, cls = car_and_pallet(FilterConfig())
+    assert held == 0 and in_any == 0
+    assert car.stats.detached >= 300
+    assert np.mean(label[car.indices] == -1) < 0.01
+    yaw = car.stats.yaw_deg % 90
+    assert min(yaw, 90 - yaw) < 5  # square to the bay again
+
+
+def _box(rng, n, lo, hi):
+    """Points on the four sides and the top of a box (lo, hi: its corners)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    p = lo + rng.random((n, 3)) * (hi - lo)
+    face = rng.integers(0, 5, n)
+    for f, (axis, end) in enumerate(((1, lo), (1, hi), (0, lo), (0, hi), (2, hi))):
+        p[face == f, axis] = end[axis]
+    return p
+
+
+@pytest.mark.parametrize("beside, taken", [
+    ("trolley", True),  # 1.1 m tall, 0.3 m from the car's side: taken out
+    ("tall", False),  # as tall as the car: a neighbour's part, the merge's business
+    ("inside", False),  # apart from the car, lower, but under its footprint: the car's own (a tyre)
+    ("end face", False),  # without it, only an end view (1.2 m deep): the piece stays as it was
+    ("in pieces", False),  # a sparse car in three parts, its largest (the roof, 0.8 m) no vehicle alone
+], ids=lambda v: str(v))
+def test_only_lower_things_outside_a_vehicle_are_detached(rng, beside, taken):
+    """The rule on one lifted mask holding a 4.5 m × 1.8 m car (1.5 m tall; 2.1 m × 1.2 m
+    for the end face) and a thing beside it, and nothing else."""
+    car = _box(rng, 30000, (3.0, 3.0, 0.25), (5.1, 4.2, 1.5) if beside == "end face" else (7.5, 4.8, 1.5))
+    if beside == "in pieces":  # roof and cabin, boot: 0.2 m apart
+        car = np.concatenate([_box(rng, 12000, (3.0, 3.0, 1.0), (3.8, 4.8, 1.5)),
+                              _box(rng, 8000, (4.0, 3.0, 0.3), (5.5, 4.8, 1.45))])
+    low = _box(rng, 2000, (4.0, 5.1, 0.2), (5.5, 5.7, 1.1))
+    thing = {"trolley": low, "end face": low, "tall": _box(rng, 2000, (4.0, 5.1, 0.3), (5.5, 5.7, 1.5)),
+             "inside": _box(rng, 2000, (4.0, 3.3, 0.02), (4.5, 4.5, 0.06)),
+             "in pieces": _box(rng, 4000, (2.0, 3.0, 0.3), (2.8, 4.8, 0.9))}[beside]  # the bonnet
+    xyz = np.concatenate([car, thing])
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+    both = bev.count > 0  # one mask over both, as a hull fill leaves them
+    (inst,) = lift_and_filter(xyz, bev, [InstanceMask(both, 1.0, "test")], FLAT, FilterConfig())
+    assert inst.accepted and inst.stats.view == "full"
+    n_thing = np.count_nonzero(inst.indices >= len(car))
+    assert (n_thing == 0) == taken
+    assert inst.stats.detached == (len(thing) if taken else 0)
+    if taken:
+        assert inst.stats.width == pytest.approx(1.8, abs=0.05)
