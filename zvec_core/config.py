@@ -234,6 +234,9 @@ class FilterConfig(_Stage):
         0.08, ge=0, description="m; an accepted instance's connected parts (voxels this size) that are lower "
         "than its vehicle and mostly outside its footprint — a pallet, a trolley, a motorcycle or a low wall "
         "joined to it in the BEV — go back to the background (0 = never)")
+    min_relative_density: float = Field(
+        0.2, ge=0, lt=1, description="an accepted instance seen in full with fewer returns per m² of footprint "
+        "than this share of the median of the scene's accepted instances is fragments, not a vehicle (0 = never)")
     end_view_min_depth: float = Field(
         0.9, ge=0, description="m; a vehicle seen at one end only (as wide as a vehicle, shallower "
         "than w_min) is kept from this depth on — its end face with the bonnet or rear window "

@@ -288,7 +288,41 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         out.append(Instance(k, idx, float(score), stats, reason is None, reason,
                             vehicle_confidence(stats, config)))
     _refuse_overlapping(out)
+    if config.min_relative_density > 0:
+        _refuse_sparse_fragments(out, config.min_relative_density)
     return out
+
+
+# the fewest accepted instances whose median density is a scene's typical vehicle's
+_DENSITY_MIN_INSTANCES = 5
+
+
+def _density(stats: InstanceStats) -> float:
+    """Returns per square metre of footprint."""
+    return stats.n_points / max(stats.length * stats.width, 1e-9)
+
+
+def _refuse_sparse_fragments(instances: list[Instance], share: float) -> None:
+    """Reject (in place) each accepted instance seen in full whose returns per square metre
+    of footprint are under ``share`` of the median of the scene's accepted instances (at
+    least ``_DENSITY_MIN_INSTANCES`` of them): a vehicle the scanner saw, however little of
+    it, is sampled like the others; a piece as sparse as this is fragments — the far ends of
+    two vehicles with a stretch of the wall between, a neighbour's side seen through a gap
+    — spread over a vehicle-sized rectangle. On the development sets (``benchmarks.segdiag``:
+    the tune seeds, with the tight gaps, the four-row layout, a low scanner and their pairs)
+    the 619 vehicles seen in full read 0.27 or more of their scene's median, 6 of the 9 false
+    instances seen in full 0.10–0.18 (the other three 0.26, 0.41, 0.66); at 0.2 those 6 were
+    refused and no vehicle."""
+    accepted = [i for i in instances if i.accepted]
+    if len(accepted) < _DENSITY_MIN_INSTANCES:
+        return
+    typical = float(np.median([_density(i.stats) for i in accepted]))
+    for inst in accepted:
+        rel = _density(inst.stats) / typical
+        if inst.stats.view != "end" and rel < share:
+            inst.accepted = False
+            inst.reason = (f"{rel:.2f} of the scene's typical returns per m² (< {share:g}): "
+                           "fragments spread over a vehicle-sized footprint, not a vehicle")
 
 
 # what :func:`_detach_lower_things` takes out of an accepted instance: a connected part (of

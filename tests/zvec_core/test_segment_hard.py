@@ -553,3 +553,32 @@ def test_only_lower_things_outside_a_vehicle_are_detached(rng, beside, taken):
     assert inst.stats.detached == (len(thing) if taken else 0)
     if taken:
         assert inst.stats.width == pytest.approx(1.8, abs=0.05)
+
+
+@pytest.mark.parametrize("scene", ["dense", "all sparse", "few"])
+def test_a_piece_far_sparser_than_the_scenes_vehicles_is_refused(rng, scene):
+    """Six car-sized pieces, one mask each: five cars and one piece holding a twentieth of
+    their returns per m² (the far ends of two vehicles and the wall between, spread over a
+    car's rectangle) — refused, saying why. A scene whose vehicles are all that sparse
+    (a sparse scanner) keeps them all; so does a scene of too few to know its typical density."""
+    n_car = {"dense": 30000, "all sparse": 1500, "few": 30000}[scene]
+    count = 3 if scene == "few" else 5
+    parts = [_box(rng, n_car, (3.0 + 2.6 * k, 3.0, 0.25), (4.8 + 2.6 * k, 7.5, 1.5)) for k in range(count)]
+    parts.append(_box(rng, 1500, (3.0 + 2.6 * count, 3.0, 0.25), (4.8 + 2.6 * count, 7.5, 1.5)))
+    xyz = np.concatenate(parts)
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+    start = np.cumsum([0] + [len(p) for p in parts])
+    masks = []
+    for a, b in zip(start, start[1:]):
+        m = np.zeros(bev.height.size, bool)
+        m[bev.pixel_of[a:b]] = True
+        masks.append(InstanceMask(m.reshape(bev.shape), 1.0, "test"))
+    inst = lift_and_filter(xyz, bev, masks, FLAT, FilterConfig())
+    sparse = next(i for i in inst if np.all(i.indices >= start[-2]))
+    others = [i for i in inst if i is not sparse]
+    assert all(i.accepted for i in others)
+    if scene == "dense":
+        assert not sparse.accepted and sparse.reason.startswith("0.05 of the scene's typical returns per m²")
+    else:
+        assert sparse.accepted
+    assert all(i.accepted for i in lift_and_filter(xyz, bev, masks, FLAT, FilterConfig(min_relative_density=0)))
