@@ -295,6 +295,10 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
 
 # the fewest accepted instances whose median density is a scene's typical vehicle's
 _DENSITY_MIN_INSTANCES = 5
+# an end view is the face the aisle saw, nearest the scanner: on the development sets the 33
+# true end views read 0.9–5.4 of their scene's median density, the 3 false ones 0.43, 0.57
+# (parts of vehicles found elsewhere) and 0.99 (two vehicles' ends side by side)
+_END_VIEW_DENSITY = 0.7
 
 
 def _density(stats: InstanceStats) -> float:
@@ -312,16 +316,18 @@ def _refuse_sparse_fragments(instances: list[Instance], share: float) -> None:
     the tune seeds, with the tight gaps, the four-row layout, a low scanner and their pairs)
     the 619 vehicles seen in full read 0.27 or more of their scene's median, 6 of the 9 false
     instances seen in full 0.10–0.18 (the other three 0.26, 0.41, 0.66); at 0.2 those 6 were
-    refused and no vehicle."""
+    refused and no vehicle. An end view must read ``_END_VIEW_DENSITY`` of the median."""
     accepted = [i for i in instances if i.accepted]
     if len(accepted) < _DENSITY_MIN_INSTANCES:
         return
     typical = float(np.median([_density(i.stats) for i in accepted]))
     for inst in accepted:
         rel = _density(inst.stats) / typical
-        if inst.stats.view != "end" and rel < share:
+        least = _END_VIEW_DENSITY if inst.stats.view == "end" else share
+        if rel < least:
             inst.accepted = False
-            inst.reason = (f"{rel:.2f} of the scene's typical returns per m² (< {share:g}): "
+            inst.reason = (f"{rel:.2f} of the scene's typical returns per m² (< {least:g}"
+                           f"{' for an end view' if inst.stats.view == 'end' else ''}): "
                            "fragments spread over a vehicle-sized footprint, not a vehicle")
 
 

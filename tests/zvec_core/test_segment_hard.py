@@ -582,3 +582,29 @@ def test_a_piece_far_sparser_than_the_scenes_vehicles_is_refused(rng, scene):
     else:
         assert sparse.accepted
     assert all(i.accepted for i in lift_and_filter(xyz, bev, masks, FLAT, FilterConfig(min_relative_density=0)))
+
+
+def test_an_end_view_sparser_than_the_scenes_vehicles_is_refused(rng):
+    """An end view is the face the aisle saw, nearest the scanner: sampled at least like the
+    scene's other vehicles. Five cars and a 2.0 m × 1.1 m end-view piece at half their
+    returns per m² (a part of a vehicle found in another piece) — refused; at their density
+    — kept as an end view."""
+    cars = [_box(rng, 30000, (3.0 + 2.6 * k, 3.0, 0.25), (4.8 + 2.6 * k, 7.5, 1.5)) for k in range(5)]
+    density = 30000 / (1.8 * 4.5)
+    for share, kept in ((0.5, False), (1.0, True)):
+        end = _box(rng, int(share * density * 2.0 * 1.1), (16.0, 3.0, 0.3), (18.0, 4.1, 1.45))
+        parts = cars + [end]
+        xyz = np.concatenate(parts)
+        bev = rasterize(xyz, FLAT, resolution=0.05)
+        start = np.cumsum([0] + [len(p) for p in parts])
+        masks = []
+        for a, b in zip(start, start[1:]):
+            m = np.zeros(bev.height.size, bool)
+            m[bev.pixel_of[a:b]] = True
+            masks.append(InstanceMask(m.reshape(bev.shape), 1.0, "test"))
+        inst = lift_and_filter(xyz, bev, masks, FLAT, FilterConfig())
+        piece = next(i for i in inst if np.all(i.indices >= start[-2]))
+        assert piece.stats.view == "end"
+        assert piece.accepted == kept, piece.reason
+        if not kept:
+            assert "for an end view" in piece.reason
