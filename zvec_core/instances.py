@@ -430,7 +430,7 @@ def _refuse_overlapping(instances: list[Instance]) -> None:
         v = np.arange(-st.width / 2, st.width / 2, _FILL_CELL) + _FILL_CELL / 2
         cells = centre + np.stack(np.meshgrid(u, v), -1).reshape(-1, 2) @ axes  # its footprint
         covered = np.zeros(len(cells), bool)
-        density = st.n_points / max(st.length * st.width, 1e-9)
+        density = _density(st)
         denser, over = True, []
         for other in kept:
             o = other.stats
@@ -442,7 +442,7 @@ def _refuse_overlapping(instances: list[Instance]) -> None:
             if inside.mean() > 0.05:
                 covered |= inside
                 over.append(other.id)
-                denser &= density >= _OVERLAP_DENSITY * o.n_points / max(o.length * o.width, 1e-9)
+                denser &= density >= _OVERLAP_DENSITY * _density(o)
         if len(cells) and covered.mean() > _MAX_OVERLAP and not denser:
             inst.accepted = False
             inst.reason = (f"{covered.mean():.0%} of its footprint inside instance(s) "

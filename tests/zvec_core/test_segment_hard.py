@@ -17,10 +17,10 @@ from zvec_core.synth._level import LEVEL_CLASSES, LevelConfig, make_level
 FLAT = Plane(normal=(0.0, 0.0, 1.0), d=0.0, inliers=0, rmse=0.0)
 
 
-def _segment(g):
+def _segment(g, filt: FilterConfig | None = None):
     cleaned, rec = preprocess(g.cloud)
     bev = rasterize(cleaned.xyz, rec.ground, resolution=SegmentConfig().resolution)
-    inst = lift_and_filter(cleaned.xyz, bev, get_segmenter().segment(bev), rec.ground, FilterConfig())
+    inst = lift_and_filter(cleaned.xyz, bev, get_segmenter().segment(bev), rec.ground, filt or FilterConfig())
     return cleaned, inst
 
 
@@ -481,12 +481,6 @@ def test_middle_row_vehicles_seen_from_both_aisles_are_one_instance_each():
     assert len(middle) == 12 and middle <= matched, sorted(middle - matched)
 
 
-def _segment_with(g, filt: FilterConfig):
-    cleaned, rec = preprocess(g.cloud)
-    bev = rasterize(cleaned.xyz, rec.ground, resolution=SegmentConfig().resolution)
-    return cleaned, lift_and_filter(cleaned.xyz, bev, get_segmenter().segment(bev), rec.ground, filt)
-
-
 def test_a_pallet_the_bev_joined_to_a_car_goes_back_to_the_background():
     """A tune level (the sparse family's): a pallet 0.2 m off a car's corner, joined to it
     in the BEV — 384 pallet points in the car's instance (18 %), its footprint tilted 37°
@@ -499,7 +493,7 @@ def test_a_pallet_the_bev_joined_to_a_car_goes_back_to_the_background():
     pallet = LEVEL_CLASSES["pallet"]
 
     def car_and_pallet(filt):
-        cleaned, inst = _segment_with(g, filt)
+        cleaned, inst = _segment(g, filt)
         label, cls = g.label[cleaned.index], g.cls[cleaned.index]
         car = next(i for i in inst if i.accepted and np.mean(label[i.indices] == 0) > 0.5)
         in_any = sum(np.count_nonzero(cls[i.indices] == pallet) for i in inst if i.accepted)
@@ -555,6 +549,19 @@ def test_only_lower_things_outside_a_vehicle_are_detached(rng, beside, taken):
         assert inst.stats.width == pytest.approx(1.8, abs=0.05)
 
 
+def _one_mask_each(parts):
+    """(points, BEV, one mask per part, the parts' first rows and the end) of ``parts`` side by side."""
+    xyz = np.concatenate(parts)
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+    start = np.cumsum([0] + [len(p) for p in parts])
+    masks = []
+    for a, b in zip(start, start[1:]):
+        m = np.zeros(bev.height.size, bool)
+        m[bev.pixel_of[a:b]] = True
+        masks.append(InstanceMask(m.reshape(bev.shape), 1.0, "test"))
+    return xyz, bev, masks, start
+
+
 @pytest.mark.parametrize("scene", ["dense", "all sparse", "few"])
 def test_a_piece_far_sparser_than_the_scenes_vehicles_is_refused(rng, scene):
     """Six car-sized pieces, one mask each: five cars and one piece holding a twentieth of
@@ -565,14 +572,7 @@ def test_a_piece_far_sparser_than_the_scenes_vehicles_is_refused(rng, scene):
     count = 3 if scene == "few" else 5
     parts = [_box(rng, n_car, (3.0 + 2.6 * k, 3.0, 0.25), (4.8 + 2.6 * k, 7.5, 1.5)) for k in range(count)]
     parts.append(_box(rng, 1500, (3.0 + 2.6 * count, 3.0, 0.25), (4.8 + 2.6 * count, 7.5, 1.5)))
-    xyz = np.concatenate(parts)
-    bev = rasterize(xyz, FLAT, resolution=0.05)
-    start = np.cumsum([0] + [len(p) for p in parts])
-    masks = []
-    for a, b in zip(start, start[1:]):
-        m = np.zeros(bev.height.size, bool)
-        m[bev.pixel_of[a:b]] = True
-        masks.append(InstanceMask(m.reshape(bev.shape), 1.0, "test"))
+    xyz, bev, masks, start = _one_mask_each(parts)
     inst = lift_and_filter(xyz, bev, masks, FLAT, FilterConfig())
     sparse = next(i for i in inst if np.all(i.indices >= start[-2]))
     others = [i for i in inst if i is not sparse]
@@ -594,14 +594,7 @@ def test_an_end_view_sparser_than_the_scenes_vehicles_is_refused(rng):
     for share, kept in ((0.5, False), (1.0, True)):
         end = _box(rng, int(share * density * 2.0 * 1.1), (16.0, 3.0, 0.3), (18.0, 4.1, 1.45))
         parts = cars + [end]
-        xyz = np.concatenate(parts)
-        bev = rasterize(xyz, FLAT, resolution=0.05)
-        start = np.cumsum([0] + [len(p) for p in parts])
-        masks = []
-        for a, b in zip(start, start[1:]):
-            m = np.zeros(bev.height.size, bool)
-            m[bev.pixel_of[a:b]] = True
-            masks.append(InstanceMask(m.reshape(bev.shape), 1.0, "test"))
+        xyz, bev, masks, start = _one_mask_each(parts)
         inst = lift_and_filter(xyz, bev, masks, FLAT, FilterConfig())
         piece = next(i for i in inst if np.all(i.indices >= start[-2]))
         assert piece.stats.view == "end"
