@@ -349,6 +349,11 @@ _DETACH_OUTSIDE = 0.5
 _DETACH_MARGIN = 0.1
 _DETACH_LOWER = 0.1
 _DETACH_MIN_POINTS = 50
+# ... and a part within the width of the largest, beyond one of its ends by less than this, is
+# the vehicle's own far end across a shadow gap (bonnet, boot, bumper): on the first
+# generator's demo garages every part the rule took out was one (5 cars, 73–245 points each,
+# 0.1–0.4 m beyond their ends); on the development sets the same counts with and without it
+_DETACH_IN_LINE_GAP = 0.5
 
 
 def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray,
@@ -357,8 +362,9 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     vehicle, or None to keep it as it is. A pallet, a trolley, a motorcycle or a low wall a
     closing or a hull fill joined to a car in the BEV is, in 3D, a separate part (voxels of
     ``detach_voxel``, 26-connected: a gap of about a voxel parts them), lower than the car
-    and mostly outside its footprint; the car's own parts lie inside it or are as tall (a
-    neighbour's side is the merge's business, not this). Such parts are taken out (they go
+    and mostly outside its footprint; the car's own parts lie inside it, are as tall (a
+    neighbour's side is the merge's business, not this) or continue it in line, within its
+    width just beyond an end (its far end across a shadow gap). Such parts are taken out (they go
     back to the background) when the rest still passes the filter; a piece that is only
     vehicle-shaped with them stays whole, and so does one that would be only an end view
     without them (a piece the filter took for a whole vehicle is not made an end view)."""
@@ -389,7 +395,9 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     drop = np.zeros(n + 1, bool)
     for c in candidates:
         rows = order[bounds[c]:bounds[c + 1]]
-        drop[c] = (np.mean(outside[rows]) >= _DETACH_OUTSIDE
+        in_line = (local[rows, 1].max() <= ms.width / 2 + _DETACH_MARGIN
+                   and local[rows, 0].min() <= ms.length / 2 + _DETACH_IN_LINE_GAP)
+        drop[c] = (np.mean(outside[rows]) >= _DETACH_OUTSIDE and not in_line
                    and np.percentile(q[rows, 2], 99) <= ms.height - _DETACH_LOWER)
     if not drop.any():
         return None

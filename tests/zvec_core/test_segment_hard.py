@@ -525,6 +525,9 @@ def _box(rng, n, lo, hi):
     ("inside", False),  # apart from the car, lower, but under its footprint: the car's own (a tyre)
     ("end face", False),  # without it, only an end view (1.2 m deep): the piece stays as it was
     ("in pieces", False),  # a sparse car in three parts, its largest (the roof, 0.8 m) no vehicle alone
+    # lower, beyond the car's end across a 0.3 m shadow gap, within its width: its own far end
+    # (the first generator's demo garage: five cars lost theirs, 73–245 points, to the rule)
+    ("far end", False),
 ], ids=lambda v: str(v))
 def test_only_lower_things_outside_a_vehicle_are_detached(rng, beside, taken):
     """The rule on one lifted mask holding a 4.5 m × 1.8 m car (1.5 m tall; 2.1 m × 1.2 m
@@ -536,6 +539,7 @@ def test_only_lower_things_outside_a_vehicle_are_detached(rng, beside, taken):
     low = _box(rng, 2000, (4.0, 5.1, 0.2), (5.5, 5.7, 1.1))
     thing = {"trolley": low, "end face": low, "tall": _box(rng, 2000, (4.0, 5.1, 0.3), (5.5, 5.7, 1.5)),
              "inside": _box(rng, 2000, (4.0, 3.3, 0.02), (4.5, 4.5, 0.06)),
+             "far end": _box(rng, 2000, (7.8, 3.2, 0.3), (8.4, 4.6, 1.0)),
              "in pieces": _box(rng, 4000, (2.0, 3.0, 0.3), (2.8, 4.8, 0.9))}[beside]  # the bonnet
     xyz = np.concatenate([car, thing])
     bev = rasterize(xyz, FLAT, resolution=0.05)
