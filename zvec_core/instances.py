@@ -354,6 +354,12 @@ _DETACH_MIN_POINTS = 50
 # generator's demo garages every part the rule took out was one (5 cars, 73–245 points each,
 # 0.1–0.4 m beyond their ends); on the development sets the same counts with and without it
 _DETACH_IN_LINE_GAP = 0.5
+# ... and a part beside it (half of it outside its width), at most this thick across, goes
+# whatever its height: a neighbour's side and roof edge seen over the gap between them. On the
+# tune split's scenes (benchmarks.generalise) mean IoU 0.940 → 0.943, the development sets'
+# counts unchanged (it takes 5 of the 30 such slivers on the tight four-row set: at tight gaps
+# the 8 cm voxels join most of them to the vehicle)
+_DETACH_SLIVER = 0.4
 
 
 def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray,
@@ -364,7 +370,8 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     ``detach_voxel``, 26-connected: a gap of about a voxel parts them), lower than the car
     and mostly outside its footprint; the car's own parts lie inside it, are as tall (a
     neighbour's side is the merge's business, not this) or continue it in line, within its
-    width just beyond an end (its far end across a shadow gap). Such parts are taken out (they go
+    width just beyond an end (its far end across a shadow gap). A thin part beside it (a
+    sliver of a neighbour's side and roof edge seen over the gap) goes however tall it is. Such parts are taken out (they go
     back to the background) when the rest still passes the filter; a piece that is only
     vehicle-shaped with them stays whole, and so does one that would be only an end view
     without them (a piece the filter took for a whole vehicle is not made an end view)."""
@@ -388,7 +395,8 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     if check(ms, config) is not None:
         return None  # its largest part alone is no vehicle: a sparse scan in pieces
     centre, axes = _frame(ms)
-    local = np.abs((q[:, :2] - centre) @ axes.T)
+    signed = (q[:, :2] - centre) @ axes.T
+    local = np.abs(signed)
     outside = (local[:, 0] > ms.length / 2 + _DETACH_MARGIN) | (local[:, 1] > ms.width / 2 + _DETACH_MARGIN)
     order = np.argsort(part, kind="stable")
     bounds = np.searchsorted(part[order], np.arange(n + 2))
@@ -397,8 +405,10 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
         rows = order[bounds[c]:bounds[c + 1]]
         in_line = (local[rows, 1].max() <= ms.width / 2 + _DETACH_MARGIN
                    and local[rows, 0].min() <= ms.length / 2 + _DETACH_IN_LINE_GAP)
-        drop[c] = (np.mean(outside[rows]) >= _DETACH_OUTSIDE and not in_line
-                   and np.percentile(q[rows, 2], 99) <= ms.height - _DETACH_LOWER)
+        lower = np.percentile(q[rows, 2], 99) <= ms.height - _DETACH_LOWER
+        sliver = (np.mean(local[rows, 1] > ms.width / 2 + _DETACH_MARGIN) >= _DETACH_OUTSIDE
+                  and np.ptp(signed[rows, 1]) <= _DETACH_SLIVER)
+        drop[c] = (np.mean(outside[rows]) >= _DETACH_OUTSIDE and not in_line and (lower or sliver))
     if not drop.any():
         return None
     kept = idx[~drop[part]]

@@ -528,6 +528,10 @@ def _box(rng, n, lo, hi):
     # lower, beyond the car's end across a 0.3 m shadow gap, within its width: its own far end
     # (the first generator's demo garage: five cars lost theirs, 73–245 points, to the rule)
     ("far end", False),
+    # a neighbour's side and roof edge seen over the gap, 0.25 m across, taller than the car:
+    # a sliver beside it, taken out (the development sets: 100–900 points of a neighbour along
+    # many a vehicle's long edge)
+    ("sliver", True),
 ], ids=lambda v: str(v))
 def test_only_lower_things_outside_a_vehicle_are_detached(rng, beside, taken):
     """The rule on one lifted mask holding a 4.5 m × 1.8 m car (1.5 m tall; 2.1 m × 1.2 m
@@ -540,6 +544,7 @@ def test_only_lower_things_outside_a_vehicle_are_detached(rng, beside, taken):
     thing = {"trolley": low, "end face": low, "tall": _box(rng, 2000, (4.0, 5.1, 0.3), (5.5, 5.7, 1.5)),
              "inside": _box(rng, 2000, (4.0, 3.3, 0.02), (4.5, 4.5, 0.06)),
              "far end": _box(rng, 2000, (7.8, 3.2, 0.3), (8.4, 4.6, 1.0)),
+             "sliver": _box(rng, 2000, (4.0, 5.1, 0.6), (6.0, 5.35, 1.6)),
              "in pieces": _box(rng, 4000, (2.0, 3.0, 0.3), (2.8, 4.8, 0.9))}[beside]  # the bonnet
     xyz = np.concatenate([car, thing])
     bev = rasterize(xyz, FLAT, resolution=0.05)
