@@ -285,6 +285,9 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
             trimmed = _detach_lower_things(xyz, idx, ground, rot, stats, config)
             if trimmed is not None:
                 idx, stats = trimmed
+            trimmed = _trim_side_sliver(xyz, idx, ground, rot, stats, config)
+            if trimmed is not None:
+                idx, stats = trimmed
         out.append(Instance(k, idx, float(score), stats, reason is None, reason,
                             vehicle_confidence(stats, config)))
     _refuse_overlapping(out)
@@ -417,6 +420,71 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     if check(st, config) is not None or (st.view != "end" and is_end_view(st, config)):
         return None  # (not a vehicle without them, or only an end view: it stays as it was)
     return kept, st
+
+
+# the sliver rule's bins across (m), and what counts as empty: this share of the median bin
+_SLIVER_BIN = 0.05
+_SLIVER_EMPTY = 0.05
+# a gap between two things is narrow (neighbours stand 0.15–0.4 m apart) and has the vehicle's
+# side right inside it (a bin within two of it holding a quarter of the median): the empty
+# middle of a car seen only along its two sides is no such gap. Chosen on the tune split
+# (benchmarks.generalise): mean IoU 0.943 → 0.945 (a half of the median and 0.3 m: 0.944;
+# without the two conditions and 0.4 m thick at most: 0.945); the development sets' counts
+# unchanged; of the tight four-row set's 30 accepted instances holding 100 or more points of a
+# neighbour, 25 after the 3D sliver rule, 19 after this one
+_SLIVER_MAX_GAP = 0.4
+_SLIVER_SIDE = 0.25
+_SLIVER_THICK = 0.6
+
+
+def _trim_side_sliver(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray,
+                      stats: InstanceStats, config: FilterConfig) -> tuple[np.ndarray, InstanceStats] | None:
+    """(indices, stats) of an accepted instance seen in full without the sliver of a neighbour
+    along one of its long edges, or None to keep it as it is. In tight gaps the 3D parts of
+    :func:`_detach_lower_things` join the neighbour's side and roof edge, seen over the gap, to
+    the vehicle; across the footprint the gap is still there: a short run of empty
+    ``_SLIVER_BIN`` bins within ``_SLIVER_THICK`` of the edge (trimmed extent), with the
+    vehicle's side right inside it. What lies beyond goes back to the background when it is at
+    most a quarter of the points and the rest still passes the filter seen in full."""
+    if stats.view != "full":
+        return None
+    p = xyz[idx]
+    centre, axes = _frame(stats)
+    a = (((p @ rot) - centre) @ axes.T)[:, 1]
+    lo, hi = np.percentile(a, [0.2, 99.8])
+    nb = int((hi - lo) / _SLIVER_BIN) + 1
+    if nb < 8:
+        return None
+    b = np.clip(((a - lo) / _SLIVER_BIN).astype(int), 0, nb - 1)
+    cnt = np.bincount(b, minlength=nb)
+    typical = np.median(cnt)
+    empty = cnt <= _SLIVER_EMPTY * typical
+    reach, max_run = int(_SLIVER_THICK / _SLIVER_BIN), int(round(_SLIVER_MAX_GAP / _SLIVER_BIN))
+    for side in (1, -1):
+        c = cnt[::-1] if side > 0 else cnt  # from this edge inward
+        e = empty[::-1] if side > 0 else empty
+        j = 1
+        while j <= reach:
+            if not e[j]:
+                j += 1
+                continue
+            k = j
+            while k < nb and e[k]:
+                k += 1  # the run is [j, k)
+            if (k - j <= max_run and k + 2 < nb and c[k:k + 2].max() >= _SLIVER_SIDE * typical
+                    and c[:j].sum() >= _DETACH_MIN_POINTS):
+                cut = (nb - j) if side > 0 else j  # first bin index (from lo) of the run's outer edge
+                drop = b >= cut if side > 0 else b < cut
+                if drop.sum() > _DETACH_MAX_SHARE * len(p):
+                    return None
+                kept = idx[~drop]
+                st = instance_stats(xyz[kept], ground, config)
+                st.view, st.detached = stats.view, stats.detached + int(drop.sum())
+                if check(st, config) is not None or is_end_view(st, config):
+                    return None
+                return kept, st
+            j = k + 1
+    return None
 
 
 # the largest share of an accepted instance's footprint that may lie in larger accepted

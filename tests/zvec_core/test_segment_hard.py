@@ -558,6 +558,39 @@ def test_only_lower_things_outside_a_vehicle_are_detached(rng, beside, taken):
         assert inst.stats.width == pytest.approx(1.8, abs=0.05)
 
 
+@pytest.mark.parametrize("case", ["neighbour's sliver", "sides only"])
+def test_a_neighbours_sliver_across_a_tight_gap_goes_but_a_cars_own_side_stays(rng, case):
+    """One lifted mask: a 4.5 m × 1.8 m car and, 0.15 m beside it, 0.25 m of a neighbour's side
+    and roof edge, taller than the car, joined to it in 3D by a few strays in the gap (the 8 cm
+    parts cannot part them): the gap across the footprint does, and the sliver goes (fails
+    without the rule). A car seen only along its two sides (a low scanner, no roof, no ends;
+    its far side sparse) keeps both: the empty middle between them is no narrow gap, and
+    what would be left is no vehicle."""
+    if case == "sides only":
+        near = _box(rng, 6000, (3.0, 3.0, 0.3), (7.5, 3.1, 1.3))
+        far = _box(rng, 1200, (3.0, 4.7, 0.3), (7.5, 4.8, 1.3))
+        xyz = np.concatenate([near, far])
+        thing = np.zeros(len(xyz), bool)
+        thing[len(near):] = True
+    else:
+        car = _box(rng, 30000, (3.0, 3.0, 0.25), (7.5, 4.8, 1.5))
+        sliver = _box(rng, 2000, (4.0, 4.95, 0.6), (6.5, 5.2, 1.6))
+        strays = np.c_[np.linspace(4.2, 6.2, 12), np.full(12, 4.87), np.linspace(0.7, 1.4, 12)]
+        xyz = np.concatenate([car, strays, sliver])
+        thing = np.zeros(len(xyz), bool)
+        thing[len(car) + len(strays):] = True
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+    (inst,) = lift_and_filter(xyz, bev, [InstanceMask(bev.count > 0, 1.0, "test")], FLAT, FilterConfig())
+    assert inst.accepted and inst.stats.view == "full"
+    held = np.count_nonzero(thing[inst.indices])
+    if case == "sides only":
+        assert held == thing.sum() and inst.stats.detached == 0
+        assert inst.stats.width == pytest.approx(1.8, abs=0.05)
+    else:
+        assert held == 0 and inst.stats.detached == thing.sum()
+        assert inst.stats.width == pytest.approx(1.8, abs=0.05)
+
+
 def _one_mask_each(parts):
     """(points, BEV, one mask per part, the parts' first rows and the end) of ``parts`` side by side."""
     xyz = np.concatenate(parts)
