@@ -233,7 +233,8 @@ class FilterConfig(_Stage):
     detach_voxel: float = Field(
         0.08, ge=0, description="m; an accepted instance's connected parts (voxels this size) that are lower "
         "than its vehicle and mostly outside its footprint — a pallet, a trolley, a motorcycle or a low wall "
-        "joined to it in the BEV — go back to the background (0 = never)")
+        "joined to it in the BEV — go back to the background, and so do slivers of a neighbour beside it "
+        "(a thin part, or what lies beyond a narrow empty gap across its footprint); 0 = never")
     min_relative_density: float = Field(
         0.2, ge=0, lt=1, description="an accepted instance seen in full with fewer returns per m² of footprint "
         "than this share of the median of the scene's accepted instances is fragments, not a vehicle (0 = never)")

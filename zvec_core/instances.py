@@ -360,8 +360,8 @@ _DETACH_IN_LINE_GAP = 0.5
 # ... and a part beside it (half of it outside its width), at most this thick across, goes
 # whatever its height: a neighbour's side and roof edge seen over the gap between them. On the
 # tune split's scenes (benchmarks.generalise) mean IoU 0.940 → 0.943, the development sets'
-# counts unchanged (it takes 5 of the 30 such slivers on the tight four-row set: at tight gaps
-# the 8 cm voxels join most of them to the vehicle)
+# counts unchanged (it takes 5 of the tight four-row set's 30 instances holding a neighbour's
+# sliver: at tight gaps the 8 cm voxels join most of them to the vehicle; _trim_side_sliver)
 _DETACH_SLIVER = 0.4
 
 
@@ -374,10 +374,11 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     and mostly outside its footprint; the car's own parts lie inside it, are as tall (a
     neighbour's side is the merge's business, not this) or continue it in line, within its
     width just beyond an end (its far end across a shadow gap). A thin part beside it (a
-    sliver of a neighbour's side and roof edge seen over the gap) goes however tall it is. Such parts are taken out (they go
-    back to the background) when the rest still passes the filter; a piece that is only
-    vehicle-shaped with them stays whole, and so does one that would be only an end view
-    without them (a piece the filter took for a whole vehicle is not made an end view)."""
+    sliver of a neighbour's side and roof edge seen over the gap) goes however tall it is.
+    Such parts are taken out (they go back to the background) when the rest still passes
+    the filter; a piece that is only vehicle-shaped with them stays whole, and so does one
+    that would be only an end view without them (a piece the filter took for a whole
+    vehicle is not made an end view)."""
     p = xyz[idx]
     q = np.c_[p @ rot, ground.height(p)]
     v = np.floor((q - q.min(0)) / config.detach_voxel).astype(np.int64)
@@ -464,7 +465,7 @@ def _trim_side_sliver(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.n
         c = cnt[::-1] if side > 0 else cnt  # from this edge inward
         e = empty[::-1] if side > 0 else empty
         j = 1
-        while j <= reach:
+        while j <= min(reach, nb - 1):
             if not e[j]:
                 j += 1
                 continue
@@ -473,8 +474,8 @@ def _trim_side_sliver(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.n
                 k += 1  # the run is [j, k)
             if (k - j <= max_run and k + 2 < nb and c[k:k + 2].max() >= _SLIVER_SIDE * typical
                     and c[:j].sum() >= _DETACH_MIN_POINTS):
-                cut = (nb - j) if side > 0 else j  # first bin index (from lo) of the run's outer edge
-                drop = b >= cut if side > 0 else b < cut
+                # the sliver: the j bins from this edge to the run
+                drop = b >= nb - j if side > 0 else b < j
                 if drop.sum() > _DETACH_MAX_SHARE * len(p):
                     return None
                 kept = idx[~drop]
