@@ -424,17 +424,19 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
 
 
 # the sliver rule's bins across (m), and what counts as empty: this share of the median bin (a
-# gap holds a few strays; 0.05 read tune's mean IoU 0.945, 0.1 reads 0.946 — standard 0.955 →
-# 0.963 —, the development sets' counts the same)
+# gap holds a few strays). 0.1 read tune's mean IoU 0.946 (0.945 here; standard 0.955 → 0.963),
+# the development sets' counts the same, but it takes a real surface sampled at a tenth of the
+# median for a gap (the far face of a trolley beside an end view, in
+# test_only_lower_things_outside_a_vehicle_are_detached): not taken
 _SLIVER_BIN = 0.05
-_SLIVER_EMPTY = 0.1
+_SLIVER_EMPTY = 0.05
 # a gap between two things is narrow (neighbours stand 0.15–0.4 m apart) and has the vehicle's
 # side right inside it (a bin within two of it holding a quarter of the median): the empty
 # middle of a car seen only along its two sides is no such gap. Chosen on the tune split
 # (benchmarks.generalise): mean IoU 0.943 → 0.945 (a half of the median and 0.3 m: 0.944;
 # without the two conditions and 0.4 m thick at most: 0.945); the development sets' counts
 # unchanged; of the tight four-row set's 30 accepted instances holding 100 or more points of a
-# neighbour, 25 after the 3D sliver rule, 16 after this one (19 with the empty share at 0.05)
+# neighbour, 25 after the 3D sliver rule, 19 after this one (16 with the empty share at 0.1)
 _SLIVER_MAX_GAP = 0.4
 _SLIVER_SIDE = 0.25
 _SLIVER_THICK = 0.6
