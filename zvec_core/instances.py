@@ -415,11 +415,19 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
         drop[c] = (np.mean(outside[rows]) >= _DETACH_OUTSIDE and not in_line and (lower or sliver))
     if not drop.any():
         return None
-    kept = idx[~drop[part]]
+    return _take_out(xyz, idx, drop[part], ground, stats, config)
+
+
+def _take_out(xyz: np.ndarray, idx: np.ndarray, out: np.ndarray, ground: Plane, stats: InstanceStats,
+              config: FilterConfig) -> tuple[np.ndarray, InstanceStats] | None:
+    """(indices, stats) of an accepted instance without its points ``out`` (a mask over
+    ``idx``), counted in ``detached``; None when the rest is no vehicle, or only an end view
+    of what the filter took for a whole one: it then stays as it was."""
+    kept = idx[~out]
     st = instance_stats(xyz[kept], ground, config)
-    st.view, st.detached = stats.view, int(len(idx) - len(kept))
+    st.view, st.detached = stats.view, stats.detached + int(np.count_nonzero(out))
     if check(st, config) is not None or (st.view != "end" and is_end_view(st, config)):
-        return None  # (not a vehicle without them, or only an end view: it stays as it was)
+        return None
     return kept, st
 
 
@@ -482,12 +490,7 @@ def _trim_side_sliver(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.n
                 drop = b >= nb - j if side > 0 else b < j
                 if drop.sum() > _DETACH_MAX_SHARE * len(p):
                     return None
-                kept = idx[~drop]
-                st = instance_stats(xyz[kept], ground, config)
-                st.view, st.detached = stats.view, stats.detached + int(drop.sum())
-                if check(st, config) is not None or is_end_view(st, config):
-                    return None
-                return kept, st
+                return _take_out(xyz, idx, drop, ground, stats, config)
             j = k + 1
     return None
 
