@@ -124,6 +124,9 @@ def main() -> None:
     ap.add_argument("--low-scanner", action="store_true",
                     help="the tune scenes with other seeds and a scanner carried at 1.3–1.5 m (it never "
                     "sees a roof: cars are rings and U's); with --four-rows, in that layout: development sets")
+    ap.add_argument("--noisy", action="store_true",
+                    help="the tune scenes with other seeds, 2 cm range noise and a quarter of the scan's "
+                    "rays returning ghosts (tune has 0.8 cm, a tenth): a development set; combines with the others")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="classical segmenter settings to try, e.g. close_radius=0.1; filter.KEY=VALUE for "
                     "the filter's (FilterConfig), e.g. filter.end_view_min_depth=0.5")
@@ -135,7 +138,9 @@ def main() -> None:
         seed = config.seed + (60_000 if args.low_scanner and args.four_rows else 50_000 if args.low_scanner
                               else 40_000 if args.tight and args.four_rows else 30_000 if args.four_rows
                               else 20_000 if args.tight else 0)
-        config = config.model_copy(update={"seed": seed})
+        config = config.model_copy(update={"seed": seed + (5_000 if args.noisy else 0)})
+        if args.noisy:
+            config = config.model_copy(update={"noise": 0.02, "ghost_rate": 0.25})
         if args.low_scanner:
             config = config.model_copy(update={"scanner_height": (1.3, 1.5)})
         if args.tight:

@@ -109,6 +109,11 @@ class ClassicalSegmenterConfig(_Stage):
     open_radius: float = Field(
         0.2, ge=0, description="m; structures thinner than 2r and longer than a vehicle are walls"
     )
+    thin_close_radius: float = Field(
+        0.05, ge=0, description="m; the elevated mask is closed by this before the opening that finds thin "
+        "structures: the speckled footprint of a sparsely seen vehicle (2 cm range noise, far from the "
+        "scanner) is then solid rather than thin — a row of such vehicles' ends flush across tight gaps "
+        "was taken for a wall — while a wall stays a line (0: the raw mask)")
     close_radius: float = Field(
         0.15, ge=0, description="m; closing radius: bridges sparse returns, never a 0.4 m gap (≤ 2r)"
     )

@@ -457,6 +457,43 @@ def test_a_low_wall_seen_only_between_the_vehicles_in_front_of_it_goes_whole():
     assert not (walls | lines)[cars].any()
 
 
+def test_a_row_of_sparsely_seen_pickups_flush_across_tight_gaps_is_not_taken_for_a_wall():
+    """Pickups 0.15–0.2 m apart, noses 0–5 cm from the wall, 2 cm range noise and ghosts:
+    each one's footprint is speckle (no 0.4 m disk fits in it, so all of it is "thin"), and
+    the tailgates facing the aisle, dense and flush, are a straight run longer than a
+    vehicle across the gaps. Was: that run taken for a wall with 78 % of a pickup's points,
+    3 of the 7 pickups only their cab (IoU ≈ 0.2). Closing the speckle first
+    (``thin_close_radius``) leaves the run a vehicle's; every pickup is one instance."""
+    g = make_level(LevelConfig(seed=2, bays=4, families=("pickup",), noise=0.02, ghost_rate=0.25,
+                               side_gap=(0.15, 0.2), wall_gap=(0.0, 0.05), negatives=0, points=750_000))
+    cleaned, inst = _segment(g)
+    matched, counted = _one_instance_per_vehicle(g, cleaned, inst)
+    assert len(counted) == 7 and counted <= matched, sorted(counted - matched)
+
+
+def test_a_wall_meeting_another_at_a_corner_is_taken_out_in_front_of_a_nose_too():
+    """A car's nose on a wall hides the stretch in front of it from the thin-structure test
+    (a disk fits in car and wall together), and the wall either side of it meets another at
+    a corner: two L's. Each arm of an L is a line of its own, so the stretch goes by its
+    line (was: an L is not a line, and the stretch stayed with the car); of the car, at most the one
+    column (5 cm) touching the wall that the line's one-pixel margin takes."""
+    from zvec_core.config import ClassicalSegmenterConfig
+    from zvec_core.segment._classical import wall_pixels
+
+    res, cfg = 0.05, ClassicalSegmenterConfig()
+    height = np.full((300, 400), np.nan, np.float32)
+    height[:, 0:3] = 2.0  # a wall along the whole west side, 15 m
+    height[0:3, :] = 2.0  # and the south and north walls meeting it, 20 m
+    height[297:300, :] = 2.0
+    car = np.zeros(height.shape, bool)
+    car[100:136, 3:93] = True  # a 4.5 m × 1.8 m car, nose at the west wall
+    height[car] = 1.5
+    h = np.nan_to_num(height, nan=-np.inf)
+    walls = wall_pixels(h >= cfg.min_height, h, res, cfg)
+    assert walls[:, 0:3].all() and walls[0:3, :].all() and walls[297:300, :].all()
+    assert not walls[100:136, 4:93].any()
+
+
 def test_middle_row_vehicles_seen_from_both_aisles_are_one_instance_each():
     """Four rows: the middle double row's vehicles face a 1 m wall, each seen from its own
     aisle at one end and over the wall, from the far aisle, at the other. Was (this

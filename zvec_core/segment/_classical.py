@@ -357,8 +357,8 @@ def _hull_fill(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
 
 
 def _long_thin(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
-    """Pixels of long thin structures: what an opening of ``open_radius`` removes, where
-    the removed part is longer than any vehicle (walls, pipes and cable runs along them) —
+    """Pixels of long thin structures: what an opening of ``open_radius`` removes (from the
+    mask closed by ``thin_close_radius``), where the removed part is longer than any vehicle (walls, pipes and cable runs along them) —
     and of such a part only its straight runs longer than a vehicle along its own axis or
     across it (:func:`_straight_runs`): a car whose nose touches the wall, its outline thin
     where the roof was not seen, is one thin part with the wall, and must not go with it."""
@@ -366,7 +366,12 @@ def _long_thin(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
     if r <= 0 or not mask.any():
         return np.zeros(mask.shape, bool)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    thin = mask & ~cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, kernel).astype(bool)
+    solid = mask.astype(np.uint8)
+    rc = int(round(cfg.thin_close_radius / res))
+    if rc > 0:  # a sparse vehicle's speckle is a solid footprint, not thin (a wall stays a line)
+        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rc + 1, 2 * rc + 1))
+        solid = cv2.morphologyEx(solid, cv2.MORPH_CLOSE, disk)
+    thin = mask & ~cv2.morphologyEx(solid, cv2.MORPH_OPEN, kernel).astype(bool)
     labels, n = ndi.label(thin, structure=np.ones((3, 3)))
     out = np.zeros(mask.shape, bool)
     for lab, box in enumerate(ndi.find_objects(labels), start=1):
@@ -395,29 +400,45 @@ def _wall_lines(mask: np.ndarray, walls: np.ndarray, height: np.ndarray, res: fl
     out = np.zeros(mask.shape, bool)
     if not walls.any():
         return out
-    labels, _ = ndi.label(walls, structure=np.ones((3, 3)))
     rows, cols = np.nonzero(mask)
     pix = np.stack([cols, rows], 1).astype(np.float64)
     top_of = height[rows, cols]
-    for lab, box in enumerate(ndi.find_objects(labels), start=1):
-        if box is None:
-            continue
-        r, c = np.nonzero(labels[box] == lab)
+    for r, c in _lines_of(walls, int(round(cfg.merge_max_length / res))):
         if len(r) < 20:
             continue
-        pts = np.stack([c + box[1].start, r + box[0].start], 1).astype(np.float64)
+        pts = np.stack([c, r], 1).astype(np.float64)
         centre = pts.mean(0)
         _, _, vt = np.linalg.svd(pts - centre, full_matrices=False)
         along = (pts - centre) @ vt[0]
         if (along.max() - along.min()) * res < cfg.merge_max_length:
             continue
         half = np.percentile(np.abs((pts - centre) @ vt[1]), 97) + 1.0
-        if half * res > 0.35:  # an L of two walls, or not a line
+        if half * res > 0.35:  # not a line
             continue
         top = float(np.median(height[pts[:, 1].astype(int), pts[:, 0].astype(int)]))
         on = (np.abs((pix - centre) @ vt[1]) <= half) & (top_of <= top + 0.1)
         out[rows[on], cols[on]] = True
     return out
+
+
+def _lines_of(walls: np.ndarray, length: int):
+    """(rows, cols) of each straight stretch of ``walls``: the straight runs of ``length``
+    pixels of each connected part along either axis of its rectangle, apart — two walls
+    meeting at a corner (an L, or a U with the walls either side) are two or three lines."""
+    labels, _ = ndi.label(walls, structure=np.ones((3, 3)))
+    for lab, box in enumerate(ndi.find_objects(labels), start=1):
+        if box is None:
+            continue
+        sub = labels[box] == lab
+        r, c = np.nonzero(sub)
+        if len(r) < 20:
+            continue
+        (_, _), (_, _), angle = cv2.minAreaRect(np.stack([c, r], 1).astype(np.float32))
+        for run in _axis_runs(sub, angle, length):
+            arms, n = ndi.label(run, structure=np.ones((3, 3)))
+            for k in range(1, n + 1):
+                r, c = np.nonzero(arms == k)
+                yield r + box[0].start, c + box[1].start
 
 
 def _line_kernel(length: int, angle: float) -> np.ndarray:
@@ -443,14 +464,20 @@ def _straight_runs(sub: np.ndarray, angle: float, length: int) -> np.ndarray:
     + 90° (the two axes of its rectangle: a wall and a wall meeting it) — breaks of up to 5
     pixels along the run bridged (a wall's scan shadows) — each thickened by one pixel
     within ``sub``."""
-    keep = np.zeros(sub.shape, np.uint8)
+    a, b = _axis_runs(sub, angle, length)
+    return a | b
+
+
+def _axis_runs(sub: np.ndarray, angle: float, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_straight_runs` along ``angle`` and along ``angle`` + 90°, apart."""
     img = np.pad(sub.astype(np.uint8), length)
+    out = []
     for a in (angle, angle + 90.0):
         bridged = cv2.morphologyEx(img, cv2.MORPH_CLOSE, _line_kernel(7, a))
         opened = cv2.morphologyEx(bridged, cv2.MORPH_OPEN, _line_kernel(length, a))
-        keep |= opened[length:-length, length:-length]
-    keep = cv2.dilate(keep, np.ones((3, 3), np.uint8))
-    return keep.astype(bool) & sub
+        keep = cv2.dilate(opened[length:-length, length:-length], np.ones((3, 3), np.uint8))
+        out.append(keep.astype(bool) & sub)
+    return out[0], out[1]
 
 
 def _pillars(bev: BEVImage, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
