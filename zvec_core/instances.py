@@ -274,6 +274,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         split = _part_across_row(xyz, split, ground, rot, config)
     if config.join_max_gap > 0:
         split = _join_ends(xyz, split, ground, rot, config, bev)
+    split = _join_halves(xyz, split, ground, config)
     split.sort(key=lambda t: -len(t[0]))
     out = []
     for k, (idx, score, stats) in enumerate(split):
@@ -684,6 +685,53 @@ def _is_whole(stats: InstanceStats, config: FilterConfig) -> bool:
     """A piece confidently one whole vehicle (its long axis is the row's): passing the
     filter, ≥ 3.8 m long and 1.8 times as long as wide."""
     return stats.length >= 3.8 and stats.length >= 1.8 * stats.width and check(stats, config) is None
+
+
+# an end face runs across its vehicle: its long side lies across the long axis the whole
+# vehicles around share. Two pieces shaped like end views whose long sides lie within this of
+# that axis (degrees), side by side, are the two halves of one vehicle cut along its length (a
+# low scanner and 2 cm noise: a car seen as a U, cut down its middle into two 2.3 m × 1.0 m
+# pieces, both taken for end views — two false vehicles for one car)
+_HALVES_ALONG = 45.0
+# ... at most this far apart across (m, between their rectangles)
+_HALVES_GAP = 0.3
+
+
+def _join_halves(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceStats]], ground: Plane,
+                 config: FilterConfig) -> list[tuple[np.ndarray, float, InstanceStats]]:
+    """Join two pieces shaped like end views (:func:`is_end_view`) that lie along the row's
+    vehicles (:func:`_row_axis` of the whole ones) side by side, at most ``_HALVES_GAP``
+    apart, when their union is one vehicle seen in full (it passes the filter and is no end
+    view): the halves of a vehicle cut down its length. Nearest pair first."""
+    st = [s for _, _, s in items]
+    whole = [k for k, s in enumerate(st) if s.n_points >= config.n_min and _is_whole(s, config)]
+    centres = np.array([st[k].center_xy for k in whole]).reshape(-1, 2)
+    yaws = np.array([st[k].yaw_deg for k in whole])
+    halves = []
+    for k, s in enumerate(st):
+        if not is_end_view(s, config):
+            continue
+        row = _row_axis(centres, yaws, np.asarray(s.center_xy))
+        if row is not None and abs((s.yaw_deg - row + 90.0) % 180.0 - 90.0) < _HALVES_ALONG:
+            halves.append(k)
+    pairs = []
+    for i, a in enumerate(halves):
+        for b in halves[i + 1:]:
+            centre_a, (along, across) = _frame(st[a])
+            d = np.asarray(st[b].center_xy) - centre_a
+            apart = abs(d @ across) - (st[a].width + st[b].width) / 2
+            if apart <= _HALVES_GAP and abs(d @ along) <= (st[a].length + st[b].length) / 4:
+                pairs.append((apart, a, b))
+    used, out = set(), []
+    for _, a, b in sorted(pairs):
+        if a in used or b in used:
+            continue
+        idx = np.concatenate([items[a][0], items[b][0]])
+        u = instance_stats(xyz[idx], ground, config)
+        if check(u, config) is None and not is_end_view(u, config):
+            used |= {a, b}
+            out.append((idx, max(items[a][1], items[b][1]), u))
+    return out + [item for k, item in enumerate(items) if k not in used]
 
 
 def _row_axis(centres: np.ndarray, yaws: np.ndarray, at: np.ndarray) -> float | None:

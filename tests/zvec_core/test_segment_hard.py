@@ -680,3 +680,23 @@ def test_an_end_view_sparser_than_the_scenes_vehicles_is_refused(rng):
         assert piece.accepted == kept, piece.reason
         if not kept:
             assert "for an end view" in piece.reason
+
+
+def test_the_two_halves_of_a_car_cut_down_its_length_are_one_instance(rng):
+    """An end face runs across its vehicle. Five cars 4.5 m long along y, and beside them a
+    car seen as a U by a low scanner, cut down its middle: two pieces 2.3 m along y and 1.0 m
+    across, each as wide as a vehicle and shallow like an end view (was: both accepted as end
+    views, two false vehicles for one car). Lying along the cars' axis side by side, they are
+    joined: one instance seen in full, 2.1 m wide. One such piece alone stays an end view."""
+    cars = [_box(rng, 30000, (3.0 + 2.6 * k, 3.0, 0.25), (4.8 + 2.6 * k, 7.5, 1.5)) for k in range(5)]
+    halves = [_box(rng, 8000, (16.0, 3.0, 0.3), (17.0, 5.3, 1.45)),
+              _box(rng, 8000, (17.1, 3.0, 0.3), (18.1, 5.3, 1.45))]
+    xyz, bev, masks, start = _one_mask_each(cars + halves)
+    inst = lift_and_filter(xyz, bev, masks, FLAT, FilterConfig())
+    assert len(inst) == 6 and all(i.accepted for i in inst)
+    car = next(i for i in inst if np.all(i.indices >= start[-3]))
+    assert len(car.indices) == 16000 and car.stats.view == "full"
+    assert car.stats.width == pytest.approx(2.1, abs=0.05)
+    xyz, bev, masks, start = _one_mask_each(cars + halves[:1])
+    piece = next(i for i in lift_and_filter(xyz, bev, masks, FLAT, FilterConfig()) if np.all(i.indices >= start[-2]))
+    assert piece.accepted and piece.stats.view == "end"
