@@ -687,6 +687,14 @@ def _is_whole(stats: InstanceStats, config: FilterConfig) -> bool:
     return stats.length >= 3.8 and stats.length >= 1.8 * stats.width and check(stats, config) is None
 
 
+def _whole_vehicles(stats: list[InstanceStats], config: FilterConfig) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """(indices, centres (K, 2), long-axis yaws (K,)) of the pieces that are confidently whole
+    vehicles (:func:`_is_whole`, ``n_min`` points or more): what the row's axis is read from."""
+    whole = [k for k, s in enumerate(stats) if s.n_points >= config.n_min and _is_whole(s, config)]
+    return (whole, np.array([stats[k].center_xy for k in whole]).reshape(-1, 2),
+            np.array([stats[k].yaw_deg for k in whole]))
+
+
 # an end face runs across its vehicle: its long side lies across the long axis the whole
 # vehicles around share. Two pieces shaped like end views whose long sides lie within this of
 # that axis (degrees), side by side, are the two halves of one vehicle cut along its length (a
@@ -704,9 +712,7 @@ def _join_halves(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceS
     apart, when their union is one vehicle seen in full (it passes the filter and is no end
     view): the halves of a vehicle cut down its length. Nearest pair first."""
     st = [s for _, _, s in items]
-    whole = [k for k, s in enumerate(st) if s.n_points >= config.n_min and _is_whole(s, config)]
-    centres = np.array([st[k].center_xy for k in whole]).reshape(-1, 2)
-    yaws = np.array([st[k].yaw_deg for k in whole])
+    _, centres, yaws = _whole_vehicles(st, config)
     halves = []
     for k, s in enumerate(st):
         if not is_end_view(s, config):
@@ -761,9 +767,7 @@ def _part_across_row(xyz: np.ndarray, items: list[tuple[np.ndarray, float, Insta
     On the development sets (all seven) `row_gap` 0.05 / 0.1 / 0.15 / 0.2 m: found 683 /
     683 / 681 / 680 of 704 vehicles, false instances 15 each; without it 676 and 16."""
     st = [s for _, _, s in items]
-    whole = [k for k, s in enumerate(st) if s.n_points >= config.n_min and _is_whole(s, config)]
-    centres = np.array([st[k].center_xy for k in whole]).reshape(-1, 2)
-    yaws = np.array([st[k].yaw_deg for k in whole])
+    whole, centres, yaws = _whole_vehicles(st, config)
     out = []
     for k, item in enumerate(items):
         idx, score, stats = item

@@ -358,10 +358,11 @@ def _hull_fill(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
 
 def _long_thin(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
     """Pixels of long thin structures: what an opening of ``open_radius`` removes (from the
-    mask closed by ``thin_close_radius``), where the removed part is longer than any vehicle (walls, pipes and cable runs along them) —
-    and of such a part only its straight runs longer than a vehicle along its own axis or
-    across it (:func:`_straight_runs`): a car whose nose touches the wall, its outline thin
-    where the roof was not seen, is one thin part with the wall, and must not go with it."""
+    mask closed by ``thin_close_radius``), where the removed part is longer than any vehicle
+    (walls, pipes and cable runs along them) — and of such a part only its straight runs
+    longer than a vehicle along its own axis or across it (:func:`_straight_runs`): a car
+    whose nose touches the wall, its outline thin where the roof was not seen, is one thin
+    part with the wall, and must not go with it."""
     r = int(round(cfg.open_radius / res))
     if r <= 0 or not mask.any():
         return np.zeros(mask.shape, bool)
@@ -435,10 +436,10 @@ def _lines_of(walls: np.ndarray, length: int):
             continue
         (_, _), (_, _), angle = cv2.minAreaRect(np.stack([c, r], 1).astype(np.float32))
         for run in _axis_runs(sub, angle, length):
-            arms, n = ndi.label(run, structure=np.ones((3, 3)))
-            for k in range(1, n + 1):
-                r, c = np.nonzero(arms == k)
-                yield r + box[0].start, c + box[1].start
+            arms, _ = ndi.label(run, structure=np.ones((3, 3)))
+            for k, arm in enumerate(ndi.find_objects(arms), start=1):
+                r, c = np.nonzero(arms[arm] == k)
+                yield r + box[0].start + arm[0].start, c + box[1].start + arm[1].start
 
 
 def _line_kernel(length: int, angle: float) -> np.ndarray:
