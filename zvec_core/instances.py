@@ -722,8 +722,8 @@ def _join_halves(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceS
             halves.append(k)
     pairs = []
     for i, a in enumerate(halves):
+        centre_a, (along, across) = _frame(st[a])
         for b in halves[i + 1:]:
-            centre_a, (along, across) = _frame(st[a])
             d = np.asarray(st[b].center_xy) - centre_a
             apart = abs(d @ across) - (st[a].width + st[b].width) / 2
             if apart <= _HALVES_GAP and abs(d @ along) <= (st[a].length + st[b].length) / 4:
