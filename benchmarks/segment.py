@@ -1,6 +1,7 @@
 """Segmentation benchmark: classical BEV backend on synthetic garages (target P, R ≥ 0.97).
 
     .venv/bin/python -m benchmarks.segment [--seeds 0 1 2 3 4 5] [--set classical.close_radius=0.1]
+                                           [--set filter.ghost_voxel=0]
 
 Each garage is the default 36 m × 30 m level with 30 vehicles (perpendicular rows
 nose-in/nose-out, one row of 60° angled bays, neighbours down to 0.4 m apart); odd seeds
@@ -45,10 +46,12 @@ def _settings(pairs: list[str]) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=list(SCENES))
-    ap.add_argument("--set", nargs="*", default=[], help="segment config overrides key=value")
+    ap.add_argument("--set", nargs="*", default=[],
+                    help="config overrides key=value: segment config, or filter.KEY for the filter's")
     ap.add_argument("--no-raster-timing", action="store_true")
     args = ap.parse_args()
-    seg_cfg = load_config(SegmentConfig, _settings(args.set))
+    seg_cfg = load_config(SegmentConfig, _settings([p for p in args.set if not p.startswith("filter.")]))
+    filt_cfg = FilterConfig.model_validate(_settings([p[len("filter."):] for p in args.set if p.startswith("filter.")]))
     segmenter = get_segmenter(seg_cfg)
     rows, totals = [], []
     for seed in args.seeds:
@@ -58,7 +61,7 @@ def main() -> None:
         t0 = time.perf_counter()
         bev = rasterize(cleaned.xyz, rec.ground, resolution=seg_cfg.resolution)
         masks = segmenter.segment(bev)
-        inst = lift_and_filter(cleaned.xyz, bev, masks, rec.ground, FilterConfig())
+        inst = lift_and_filter(cleaned.xyz, bev, masks, rec.ground, filt_cfg)
         seconds = time.perf_counter() - t0
         accepted = [cleaned.index[i.indices] for i in inst if i.accepted]
         s = instance_scores(accepted, g.label, domain=cleaned.index)

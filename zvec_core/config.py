@@ -240,6 +240,10 @@ class FilterConfig(_Stage):
         "than its vehicle and mostly outside its footprint — a pallet, a trolley, a motorcycle or a low wall "
         "joined to it in the BEV — go back to the background, and so do slivers of a neighbour beside it "
         "(a thin part, or what lies beyond a narrow empty gap across its footprint); 0 = never")
+    ghost_voxel: float = Field(
+        0.05, ge=0, description="m; an accepted instance's returns alone in a voxel this size are tested "
+        "against the surface their 10 nearest neighbours show, and those off it by more than two point "
+        "spacings — ghost returns from behind glass — go back to the background (0 = never)")
     min_relative_density: float = Field(
         0.2, ge=0, lt=1, description="an accepted instance seen in full with fewer returns per m² of footprint "
         "than this share of the median of the scene's accepted instances is fragments, not a vehicle (0 = never)")

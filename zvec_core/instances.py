@@ -26,8 +26,10 @@ import cv2
 import numpy as np
 from pydantic import BaseModel
 from scipy import ndimage as ndi
+from scipy.spatial import cKDTree
 
 from .bev import BODY_BAND, BEVImage, gather_csr, leveling_rotation
+from .complete._clean import observed_spacing, off_surface
 from .config import FilterConfig
 from .preprocess import Plane
 from .segment import InstanceMask
@@ -47,6 +49,9 @@ class InstanceStats(BaseModel):
     view: str = "full"
     # points of lower things beside the vehicle taken out of it (:func:`_detach_lower_things`)
     detached: int = 0
+    # returns off the vehicle's surface (ghosts) given back to the background after the
+    # filter accepted it (:func:`_off_surface_returns`)
+    off_surface: int = 0
 
 
 @dataclass
@@ -294,7 +299,49 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     _refuse_overlapping(out)
     if config.min_relative_density > 0:
         _refuse_sparse_fragments(out, config.min_relative_density)
+    if config.ghost_voxel > 0:
+        for inst in out:
+            if inst.accepted:
+                off = _off_surface_returns(xyz[inst.indices], config.ghost_voxel)
+                if off.any():
+                    inst.indices = inst.indices[~off]
+                    inst.stats.n_points = len(inst.indices)
+                    inst.stats.off_surface = int(off.sum())
     return out
+
+
+# the completer's outlier pass (:func:`.complete._clean.off_surface`: two spacings off the
+# plane of the nearest neighbours, chosen there on the tune split) on the returns alone in
+# their ``FilterConfig.ghost_voxel`` voxel. On the tune split's 158 accepted instances those
+# are 19 % of the points and hold 95 % of the ghosts the full pass flags; 54 % of the ghosts
+# are flagged and 0.21 % of the vehicles' own points (the completer's full pass, with its
+# isolation test: 64 % / 0.34 %, at five times the cost), matched instances' mean IoU 0.945 →
+# 0.953. 10 neighbours, not the completer's 16: the same IoU on tune (16: 58 % / 0.28 %) at
+# two thirds of the cost. Tests at voxel level alone (the counts in the 3 × 3 × 3 voxels
+# around a point against its column's or its instance's, or the plane of those voxels'
+# summed moments) flagged at best 17 % of the ghosts for 0.07 % of own points, or lost more
+# of them than they gained
+_GHOST_K = 10
+_GHOST_OFF_PLANE = 2.0
+_GHOST_SPACING_SAMPLE = 300
+
+
+def _off_surface_returns(p: np.ndarray, voxel: float) -> np.ndarray:
+    """(N,) bool: the returns of one vehicle off the surface around them (ghosts from behind
+    glass, 5 cm–1.2 m along the ray), tested where a ghost can be: alone in its voxel."""
+    if len(p) <= _GHOST_K:
+        return np.zeros(len(p), bool)
+    key = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)
+    dims = key.max(axis=0) + 1
+    flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    order = np.argsort(flat)
+    v = flat[order]
+    new = np.r_[True, v[1:] != v[:-1]]  # first of its voxel; alone when the next one is too
+    alone = np.sort(order[new & np.r_[new[1:], True]])
+    tree = cKDTree(p, balanced_tree=False)  # (exact queries; builds in 0.6 × the time here)
+    spacing = observed_spacing(p, 8, tree, sample=_GHOST_SPACING_SAMPLE)
+    return off_surface(p, spacing, k=_GHOST_K, off_plane=_GHOST_OFF_PLANE, isolation=0, tree=tree,
+                       only=alone)
 
 
 # the fewest accepted instances whose median density is a scene's typical vehicle's

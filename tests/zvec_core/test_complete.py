@@ -243,6 +243,12 @@ def test_off_surface_flags_returns_off_a_plane_and_keeps_the_plane(rng):
     # in any unit: the same points in kilometres give the same flags
     np.testing.assert_array_equal(off_surface(pts / 1000, observed_spacing(pts / 1000)), flag)
     assert not off_surface(pts[:10], 0.01).any()  # too few to tell
+    # tested only where asked (the filter's pass): the same off-plane flags there, none elsewhere
+    only = np.r_[np.arange(0, len(plane), 7), np.arange(len(plane), len(pts))]
+    part = off_surface(pts, observed_spacing(pts), only=only)
+    np.testing.assert_array_equal(part[only], off_surface(pts, observed_spacing(pts), isolation=0)[only])
+    assert not np.delete(part, only).any()
+    assert not off_surface(pts, 0.01, only=np.zeros(0, int)).any()
 
 
 def test_ghost_returns_are_left_out_of_the_fit_and_kept_in_the_output(garage_scene):

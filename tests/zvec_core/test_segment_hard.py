@@ -471,6 +471,45 @@ def test_a_row_of_sparsely_seen_pickups_flush_across_tight_gaps_is_not_taken_for
     assert len(counted) == 7 and counted <= matched, sorted(counted - matched)
 
 
+def test_ghost_returns_behind_a_vehicles_glass_go_back_to_the_background():
+    """A quarter of the glass returns come from behind the glass (5 cm–1.2 m along the ray,
+    labelled outliers); the BEV takes those over a footprint into its vehicle. The filter's
+    off-surface pass gives over a third of them back to the background (here 42 %) and next to
+    none of the vehicles' own returns (0.4 %): each accepted instance is the one without the pass less the
+    points its ``off_surface`` counts, and its IoU with its vehicle rises."""
+    g = make_level(LevelConfig(seed=3, bays=4, ghost_rate=0.25, negatives=0, points=750_000))
+    cleaned, kept = _segment(g)
+    _, whole = _segment(g, FilterConfig(ghost_voxel=0))
+    label, ghost = g.label[cleaned.index], g.cls[cleaned.index] == LEVEL_CLASSES["ghost"]
+    gone_ghosts = gone_own = n_ghosts = n_own = 0
+    for a, b in zip(kept, whole):
+        assert (a.id, a.accepted) == (b.id, b.accepted)
+        if not a.accepted:
+            np.testing.assert_array_equal(a.indices, b.indices)
+            continue
+        gone = np.setdiff1d(b.indices, a.indices)
+        assert np.isin(a.indices, b.indices).all() and len(gone) == a.stats.off_surface
+        assert a.stats.n_points == len(a.indices)
+        ids, n = np.unique(label[b.indices][label[b.indices] >= 0], return_counts=True)
+        own = int(ids[np.argmax(n)])
+        gone_ghosts += ghost[gone].sum()
+        n_ghosts += ghost[b.indices].sum()
+        gone_own += (label[gone] == own).sum()
+        n_own += (label[b.indices] == own).sum()
+    assert n_ghosts > 500
+    assert gone_ghosts >= 0.35 * n_ghosts and gone_own <= 0.006 * n_own, (gone_ghosts, n_ghosts, gone_own, n_own)
+    # none of the points given back is in another instance: they are the background's
+    gone_all = np.setdiff1d(np.concatenate([b.indices for b in whole if b.accepted]),
+                            np.concatenate([a.indices for a in kept if a.accepted]))
+    assert ghost[gone_all].mean() > 0.6
+    # and the instances are the truer for it (instance_scores' mean IoU over matches)
+    from zvec_core.metrics import instance_scores
+
+    iou = [instance_scores([cleaned.index[i.indices] for i in inst if i.accepted], g.label,
+                           domain=cleaned.index)["mean_iou"] for inst in (kept, whole)]
+    assert iou[0] > iou[1] + 0.005, iou
+
+
 def test_a_wall_meeting_another_at_a_corner_is_taken_out_in_front_of_a_nose_too():
     """A car's nose on a wall hides the stretch in front of it from the thin-structure test
     (a disk fits in car and wall together), and the wall either side of it meets another at
@@ -617,7 +656,10 @@ def test_a_neighbours_sliver_across_a_tight_gap_goes_but_a_cars_own_side_stays(r
         thing = np.zeros(len(xyz), bool)
         thing[len(car) + len(strays):] = True
     bev = rasterize(xyz, FLAT, resolution=0.05)
-    (inst,) = lift_and_filter(xyz, bev, [InstanceMask(bev.count > 0, 1.0, "test")], FLAT, FilterConfig())
+    # (the off-surface pass off: these boxes are filled volumes, not surfaces, and a sparse
+    # volume's returns are off any plane their neighbours show)
+    (inst,) = lift_and_filter(xyz, bev, [InstanceMask(bev.count > 0, 1.0, "test")], FLAT,
+                              FilterConfig(ghost_voxel=0))
     assert inst.accepted and inst.stats.view == "full"
     held = np.count_nonzero(thing[inst.indices])
     if case == "sides only":

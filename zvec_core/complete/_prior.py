@@ -52,7 +52,7 @@ from ..config import PriorConfig
 from ..geometry import pca_normals
 from . import RULE_BODY, RULE_MIRROR, Completion
 from ._body import MAX_SPAN_PER_LENGTH, fit_body, thin, thin_index
-from ._clean import off_surface
+from ._clean import observed_spacing, off_surface
 
 # outer surface of a unit-length car in the canonical frame (sides, roof/hood, ends), ≈
 _SURFACE_AREA = 1.6
@@ -61,15 +61,6 @@ _SURFACE_AREA = 1.6
 # The bounds on a vehicle's proportions are in :mod:`._body` (``MIN_LENGTH_PER_WIDTH``,
 # ``MAX_SPAN_PER_LENGTH``).
 _HALF_WIDTH_PER_LENGTH = 0.205
-
-
-def observed_spacing(points: np.ndarray, k: int = 8, tree: cKDTree | None = None) -> float:
-    """Median distance to the k-th neighbour / √k: the observation's point spacing
-    (``tree``: a KD-tree of ``points`` already built)."""
-    n = len(points)
-    sample = points if n <= 5000 else points[np.random.default_rng(0).choice(n, 5000, replace=False)]
-    d, _ = (tree or cKDTree(points)).query(sample, k=min(k + 1, n))
-    return float(np.median(d[:, -1]) / math.sqrt(k) * 1.5)
 
 
 def symmetry_plane(points: np.ndarray, *, quantile: float = 50.0, margin: float = 0.05,
