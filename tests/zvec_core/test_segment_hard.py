@@ -457,6 +457,30 @@ def test_a_low_wall_seen_only_between_the_vehicles_in_front_of_it_goes_whole():
     assert not (walls | lines)[cars].any()
 
 
+def test_a_walls_free_stretch_with_a_vehicles_outline_hanging_off_its_end_is_a_wall():
+    """The low middle wall of a four-row layout, 11 m of it free; at one end the corner of a
+    car seen as an outline only (no roof), its nose on the wall, and at the other a stub of
+    another's bumper: the thin part they make has a rectangle tilted by 12°, along which no
+    straight run of a vehicle's length lies, so the wall stayed (was, on a development set:
+    the whole middle wall joined to the cars in front of it, three instances' background).
+    The part's strongest line gives the wall's angle; the outline stays."""
+    from zvec_core.config import ClassicalSegmenterConfig
+    from zvec_core.segment._classical import _long_thin
+
+    res, cfg = 0.05, ClassicalSegmenterConfig()
+    height = np.full((200, 600), np.nan, np.float32)
+    height[100:104, 300:520] = 1.0  # the free stretch, 11 m × 0.2 m
+    outline = np.zeros(height.shape, bool)
+    outline[104:150, 296:300] = True  # the car's nose corner: down its side...
+    outline[146:150, 230:300] = True  # ...and along it
+    outline[96:100, 510:520] = True  # the stub
+    height[outline] = 1.3
+    mask = np.nan_to_num(height, nan=-np.inf) >= cfg.min_height
+    walls = _long_thin(mask, res, cfg)
+    assert walls[100:104, 300:520].mean() > 0.95
+    assert walls[outline].sum() <= 0.05 * outline.sum()  # where the wall's thickening reaches
+
+
 def test_a_row_of_sparsely_seen_pickups_flush_across_tight_gaps_is_not_taken_for_a_wall():
     """Pickups 0.15–0.2 m apart, noses 0–5 cm from the wall, 2 cm range noise and ghosts:
     each one's footprint is speckle (no 0.4 m disk fits in it, so all of it is "thin"), and

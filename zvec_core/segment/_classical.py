@@ -385,8 +385,28 @@ def _long_thin(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
         pts = np.argwhere(sub)[:, ::-1].astype(np.float32)
         (_, _), (w, h), angle = cv2.minAreaRect(pts)
         if (max(w, h) + 1) * res > cfg.merge_max_length:
-            out[box] |= _straight_runs(sub, angle, int(round(cfg.merge_max_length / res)))
+            length = int(round(cfg.merge_max_length / res))
+            runs = _straight_runs(sub, angle, length)
+            if not runs.any():  # the rectangle tilted by what hangs off the wall: its line's own angle
+                line = _strongest_line(sub, length)
+                if line is not None:
+                    runs = _straight_runs(sub, line, length)
+            out[box] |= runs
     return out
+
+
+def _strongest_line(sub: np.ndarray, votes: int) -> float | None:
+    """Angle (degrees, image x towards y, as :func:`cv2.minAreaRect` gives) of the straight
+    line through the most pixels of ``sub`` (standard Hough transform, 1 px × 1°), if at
+    least ``votes`` pixels lie on it; else None. A wall's free stretch with the corner of a
+    vehicle's outline hanging off one end has a rectangle tilted by several degrees, along
+    which no straight run of a vehicle's length lies (the middle wall of a four-row layout,
+    noses on it: 7° on a development set); its line does not tilt."""
+    lines = cv2.HoughLines(sub.astype(np.uint8), 1, np.pi / 180.0, votes)
+    if lines is None or len(lines) == 0:
+        return None
+    theta = float(lines[0][0][1])  # the line's normal; OpenCV sorts by votes, most first
+    return float(np.degrees(theta)) - 90.0
 
 
 def _wall_lines(mask: np.ndarray, walls: np.ndarray, height: np.ndarray, res: float,
