@@ -54,6 +54,43 @@ def test_cars_beside_pillars_take_none_of_the_pillar():
         assert np.mean(cls[i.indices] == LEVEL_CLASSES["pillar"]) < 0.05, i.stats
 
 
+def test_a_pillar_one_pixel_from_a_vans_end_is_a_pillar_and_the_vans_side_is_not(rng):
+    """A van's end whose every pixel reads as a column (its roof at the band's top, ghosts
+    below it: the mean height well under the top), and 5 cm beside it a pillar seen as an L of
+    two faces. Closing the column mask (which joins a pillar's broken faces) joined the two
+    into one group larger than a pillar, and the pillar went with the van (was: two pillars
+    at vans' corners, 1 300–1 400 of each instance's points, on a development set). The
+    pillar's own pixels, unclosed, are a group of their own; the van's side beyond its end —
+    a line of column pixels broken into pieces — stays the van's."""
+    from zvec_core.config import ClassicalSegmenterConfig
+    from zvec_core.segment._classical import _pillars
+
+    res = 0.05
+    centres = (np.arange(40) + 0.5) * res
+    gx, gy = np.meshgrid(centres, centres)  # the van's end, 2 m × 2 m: pixels 0–39
+    end = np.c_[gx.ravel(), gy.ravel(), np.full(gx.size, 1.98)]
+    below = np.c_[np.repeat(end[:, :2], 2, axis=0), rng.uniform(0.6, 1.6, 2 * len(end))]
+    along = np.repeat((np.arange(54, 134) + 0.5) * res, 12)
+    side = np.c_[along, np.tile(np.repeat([0.5, 1.5], 6) * res, 80), np.tile(np.linspace(0.3, 1.98, 6), 160)]
+    side = side[(np.arange(len(side)) // 12) % 20 != 0]  # its side on beyond the pillar, broken every metre
+    pz = np.linspace(0.05, 2.0, 12)
+    face_a = [(x, 0.5 * res, z) for x in (np.arange(41, 53) + 0.5) * res for z in pz]  # pixel 40 empty
+    face_b = [(52.5 * res, y, z) for y in (np.arange(0, 12) + 0.5) * res for z in pz]
+    pillar = np.array(face_a + face_b)  # 0.6 m × 0.6 m
+    xyz = np.concatenate([end, below, side, pillar])
+    xyz[:, 1] += 1.0  # off the grid's edge
+    pillar[:, 1] += 1.0
+    xyz = np.r_[xyz, [[0.0, 0.0, 0.0]]]  # the grid's corner at 0: the points at pixel centres
+    bev = rasterize(xyz, FLAT, resolution=res)
+    found = _pillars(bev, res, ClassicalSegmenterConfig())
+    px = lambda p: np.unique(bev.pixel_of[np.flatnonzero(np.isin(xyz, p).all(axis=1))])  # noqa: E731
+    on_pillar = found.ravel()[px(pillar)]
+    assert on_pillar.all()
+    van = np.zeros(bev.shape, bool)
+    van.ravel()[px(xyz[: len(end) + len(below) + len(side)])] = True
+    assert found[van].sum() <= 0.1 * found.sum()  # at most the pillar's one-pixel growth
+
+
 def test_slivers_walls_and_small_things_are_rejected_for_their_width(rng):
     cfg = FilterConfig()
     side = np.c_[rng.random((3000, 2)) * [4.5, 0.5], 0.3 + rng.random(3000) * 1.2]  # one side of a car

@@ -501,6 +501,14 @@ def _axis_runs(sub: np.ndarray, angle: float, length: int) -> tuple[np.ndarray, 
     return out[0], out[1]
 
 
+# a pillar's faces found apart from a larger group of columns: 20 pixels or more, and an L
+# (two faces) at least 0.2 m across its rectangle's narrow side — a stretch of a sparsely
+# seen van's side, broken into pieces a metre long, is a line (on a development set two
+# vans were cut in two where such stretches were taken for pillars)
+_PILLAR_MIN_PIECE = 20
+_PILLAR_MIN_ACROSS = 0.2
+
+
 def _pillars(bev: BEVImage, res: float, cfg: ClassicalSegmenterConfig) -> np.ndarray:
     """Pixels of pillars (and other free-standing columns): pixels whose points reach
     ``pillar_height`` with a mean height 8 % or more below it (points down the column —
@@ -512,8 +520,8 @@ def _pillars(bev: BEVImage, res: float, cfg: ClassicalSegmenterConfig) -> np.nda
         return np.zeros(bev.shape, bool)
     top = np.nan_to_num(bev.height, nan=-np.inf)
     mean = np.nan_to_num(bev.mean_height, nan=np.inf)
-    column = ((top >= cfg.pillar_height) & (mean < 0.92 * top)).astype(np.uint8)
-    column = cv2.morphologyEx(column, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    raw = (top >= cfg.pillar_height) & (mean < 0.92 * top)
+    column = cv2.morphologyEx(raw.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     labels, n = ndi.label(column, structure=np.ones((3, 3)))
     out = np.zeros(bev.shape, bool)
     limit = cfg.pillar_max_size / res
@@ -521,8 +529,24 @@ def _pillars(bev: BEVImage, res: float, cfg: ClassicalSegmenterConfig) -> np.nda
         if box is None:
             continue
         sub = labels[box] == lab
-        if sub.sum() >= 4 and max(box[0].stop - box[0].start, box[1].stop - box[1].start) <= limit:
-            out[box] |= sub
+        if max(box[0].stop - box[0].start, box[1].stop - box[1].start) <= limit:
+            if sub.sum() >= 4:
+                out[box] |= sub
+            continue
+        # too large: the closing may have joined a pillar to the columns of a tall vehicle's
+        # end beside it (a van's roof, ghosts below it, reads as columns); its own pixels,
+        # unclosed, are a group of their own
+        parts, _ = ndi.label(sub & raw[box], structure=np.ones((3, 3)))
+        for k, pbox in enumerate(ndi.find_objects(parts), start=1):
+            if pbox is None:
+                continue
+            piece = parts[pbox] == k
+            if (piece.sum() < _PILLAR_MIN_PIECE
+                    or max(pbox[0].stop - pbox[0].start, pbox[1].stop - pbox[1].start) > limit):
+                continue
+            (_, _), (w, h), _ = cv2.minAreaRect(np.argwhere(piece)[:, ::-1].astype(np.float32))
+            if (min(w, h) + 1) * res >= _PILLAR_MIN_ACROSS:  # two faces, an L: not a stretch of a side
+                out[box][pbox] |= piece
     if out.any():
         out = cv2.dilate(out.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     return out
