@@ -513,7 +513,9 @@ def _pillars(bev: BEVImage, res: float, cfg: ClassicalSegmenterConfig) -> np.nda
     """Pixels of pillars (and other free-standing columns): pixels whose points reach
     ``pillar_height`` with a mean height 8 % or more below it (points down the column —
     half of it hidden by a car beside it — not a flat roof), in a group no larger than
-    ``pillar_max_size`` across. From the
+    ``pillar_max_size`` across (the pixels closed by one first, joining a pillar's broken
+    faces; in a closed group too large, its own unclosed L-shaped groups: a pillar the closing
+    joined to a van's end beside it, see ``_PILLAR_MIN_PIECE``). From the
     aisle a pillar shows one or two faces: a short line or an L of such pixels, where a
     van's side is a line of them as long as the van. Returned grown by one pixel."""
     if cfg.pillar_max_size <= 0:
