@@ -535,8 +535,8 @@ def test_a_row_of_sparsely_seen_pickups_flush_across_tight_gaps_is_not_taken_for
 def test_ghost_returns_behind_a_vehicles_glass_go_back_to_the_background():
     """A quarter of the glass returns come from behind the glass (5 cm–1.2 m along the ray,
     labelled outliers); the BEV takes those over a footprint into its vehicle. The filter's
-    off-surface pass gives over a third of them back to the background (here 42 %) and next to
-    none of the vehicles' own returns (0.4 %): each accepted instance is the one without the pass less the
+    off-surface pass gives over a third of them back to the background (here 38 %) and next to
+    none of the vehicles' own returns (0.3 %): each accepted instance is the one without the pass less the
     points its ``off_surface`` counts, and its IoU with its vehicle rises."""
     g = make_level(LevelConfig(seed=3, bays=4, ghost_rate=0.25, negatives=0, points=750_000))
     cleaned, kept = _segment(g)
