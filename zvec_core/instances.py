@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 from .bev import BODY_BAND, BEVImage, gather_csr, leveling_rotation
 from .complete._clean import observed_spacing, off_surface
 from .config import FilterConfig
-from .preprocess import Plane
+from .preprocess import Plane, voxel_keys
 from .segment import InstanceMask
 
 
@@ -300,14 +300,22 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     if config.min_relative_density > 0:
         _refuse_sparse_fragments(out, config.min_relative_density)
     if config.ghost_voxel > 0:
-        for inst in out:
-            if inst.accepted:
-                off = _off_surface_returns(xyz[inst.indices], config.ghost_voxel)
-                if off.any():
-                    inst.indices = inst.indices[~off]
-                    inst.stats.n_points = len(inst.indices)
-                    inst.stats.off_surface = int(off.sum())
+        _give_back_off_surface(xyz, out, config.ghost_voxel)
     return out
+
+
+def _give_back_off_surface(xyz: np.ndarray, instances: list[Instance], voxel: float) -> None:
+    """Take (in place) each accepted instance's returns off its surface
+    (:func:`_off_surface_returns`) out of it, counted in ``stats.off_surface``: they go back
+    to the background."""
+    for inst in instances:
+        if not inst.accepted:
+            continue
+        off = _off_surface_returns(xyz[inst.indices], voxel)
+        if off.any():
+            inst.indices = inst.indices[~off]
+            inst.stats.n_points = len(inst.indices)
+            inst.stats.off_surface = int(off.sum())
 
 
 # the completer's outlier pass (:func:`.complete._clean.off_surface`: two spacings off the
@@ -331,9 +339,7 @@ def _off_surface_returns(p: np.ndarray, voxel: float) -> np.ndarray:
     glass, 5 cm–1.2 m along the ray), tested where a ghost can be: alone in its voxel."""
     if len(p) <= _GHOST_K:
         return np.zeros(len(p), bool)
-    key = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)
-    dims = key.max(axis=0) + 1
-    flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    flat = voxel_keys(p, voxel)
     order = np.argsort(flat)
     v = flat[order]
     new = np.r_[True, v[1:] != v[:-1]]  # first of its voxel; alone when the next one is too

@@ -296,13 +296,17 @@ def height_band(xyz: np.ndarray, ground: Plane, config: BandConfig | None = None
 # ---------------------------------------------------------------------------- denoise
 
 
+def voxel_keys(xyz: np.ndarray, voxel: float) -> np.ndarray:
+    """(N,) int64: each point's voxel (cubes of ``voxel`` from the points' lower corner) as
+    one flat key; equal keys, same voxel."""
+    ijk = np.floor((xyz - xyz.min(axis=0)) / voxel).astype(np.int64)
+    dims = ijk.max(axis=0) + 1
+    return (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+
+
 def voxel_downsample(xyz: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     """Centroid of each occupied voxel and each point's voxel index (one sort)."""
-    lo = xyz.min(axis=0)
-    ijk = np.floor((xyz - lo) / voxel).astype(np.int64)
-    dims = ijk.max(axis=0) + 1
-    key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(voxel_keys(xyz, voxel), return_inverse=True, return_counts=True)
     centroids = np.stack(
         [np.bincount(inverse, weights=xyz[:, i], minlength=len(counts)) for i in range(3)], 1
     ) / counts[:, None]
