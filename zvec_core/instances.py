@@ -346,8 +346,10 @@ def _off_surface_returns(p: np.ndarray, voxel: float) -> np.ndarray:
     alone = np.sort(order[new & np.r_[new[1:], True]])
     tree = cKDTree(p, balanced_tree=False)  # (exact queries; builds in 0.6 × the time here)
     spacing = observed_spacing(p, 8, tree, sample=_GHOST_SPACING_SAMPLE)
+    # one thread: a vehicle's few thousand candidates are queried quicker than two threads
+    # start (the 10 M-point benchmark garage's 100 instances: 1.07–1.14 s against 1.23–1.30 s)
     return off_surface(p, spacing, k=_GHOST_K, off_plane=_GHOST_OFF_PLANE, isolation=0, tree=tree,
-                       only=alone)
+                       only=alone, workers=1)
 
 
 # the fewest accepted instances whose median density is a scene's typical vehicle's

@@ -45,18 +45,19 @@ def observed_spacing(points: np.ndarray, k: int = 8, tree: cKDTree | None = None
 
 def off_surface(points: np.ndarray, spacing: float, *, k: int = 16, off_plane: float = 2.0,
                 isolation: float = 3.0, tree: cKDTree | None = None,
-                only: np.ndarray | None = None) -> np.ndarray:
+                only: np.ndarray | None = None, workers: int = -1) -> np.ndarray:
     """(N,) bool: the points off the surface their neighbours show (see the module's text);
     ``spacing``: the observation's point spacing, in the points' units. With ``only``
     (indices) just those points are tested, against all of them, and by the off-plane test
     alone (isolation compares a point with its neighbours' own tests); ``isolation`` 0 skips
-    that test."""
+    that test; ``workers``: the neighbour query's threads (scipy starts Python threads for
+    each query: for a few thousand points one thread is quicker)."""
     n = len(points)
     flag = np.zeros(n, bool)
     if n <= k or (only is not None and len(only) == 0):
         return flag
     test = points if only is None else points[only]
-    d, nb = (tree or cKDTree(points)).query(test, k=k + 1, workers=-1)
+    d, nb = (tree or cKDTree(points)).query(test, k=k + 1, workers=workers)
     d, nb = d[:, 1:], nb[:, 1:]  # the point itself is its own nearest neighbour
     normal, centre = pca_normals(points, nb)
     off = np.abs(np.einsum("ij,ij->i", test - centre, normal)) > off_plane * spacing
