@@ -118,33 +118,25 @@ _MAX_SPAN_PER_HEIGHT = 1.5
 
 
 def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> float | None:
-    """z of the edge where a half of a vehicle's width stops across its roof, or None.
+    """z of the edge where the view stops across the roof at its full height, or None.
 
     A car's roof is highest on its centre line (its crown; roofs are cambered) and falls
-    off to its shoulders. A view no wider than half a vehicle whose roof stands higher at
-    one edge of its width than at the other, fallen off to a shoulder there, stops at or
-    beyond the centre line: the rest of the width was hidden (a neighbour, the scanner's
-    own shadow, the crown itself for a scanner below the roof) or cut away.
+    off to its shoulders. A view whose roof is highest at one edge of its width, while at
+    the other the roof has fallen off to a shoulder, stops at or beyond the centre line:
+    the rest of the width was hidden (a neighbour, the scanner's own shadow) or cut away.
     Strips 2 % of the length wide across the width, the outermost two reaching in from the
     view's edges (its 0.2nd and 99.8th percentiles across: a few strays are no edge); a
     strip's roof is the 95th percentile of its heights, and only a strip of ``need`` points
     or more (and 0.2 % of the view's) has one: a 95th percentile of fewer is their highest
     stray, a sparse view has none, and an edge where the view thins out is no place where
-    it stopped. None unless both edges and four in five strips have a roof and one edge's
-    stands more than ``tol`` above the other's, and None when twice the view's width would
-    be wider than a vehicle of its length or its height can be (``_body.MAX_SPAN_PER_LENGTH``,
-    ``_MAX_SPAN_PER_HEIGHT``): the view is then of the whole width, its roof flat or a part of
-    it cut away (a hole at one shoulder leaves the roof higher at the other edge).
-    The higher edge need not be the view's highest strip (roof bars, a roof box or the top
-    of a windscreen may stand inside it; on the tune split's halves the cut edge lies up to
-    0.038 of the length below it). The first version also asked the higher edge to be within
-    ``tol`` of the highest strip and the other to lie ``2 tol`` below it; on the tune split
-    (71 garage vehicles, a side cut away as the holes benchmark cuts, every vehicle of
-    ≥ 2 000 points of one scene per family) recall@1 % of the cut side 0.608 → 0.751 without
-    those two (a drop of 0.01 / 0.025 / 0.04 / 0.06: 0.751 / 0.751 / 0.753 / 0.691 with no peak
-    condition; with a peak condition of 0.04 and a drop of 0.025 also 0.751). Earlier: need 20 /
-    10 / 5 → 0.53 / 0.61 / 0.65; at 5 and 10 no view of the robustness protocol (10 vehicles,
-    50 … 1 %) fires.
+    it stopped. None unless both edges and four in five strips have a roof, one edge's is
+    within ``tol`` of the highest and the other edge's lies below it by more than ``2 tol``,
+    and None when twice the view's width would be wider than a vehicle of its length can be
+    (``_body.MAX_SPAN_PER_LENGTH``): the view is then of the whole width, its roof flat or a part
+    of it cut away (a hole at one shoulder leaves the roof highest at the other edge).
+    On the tune split (garage vehicles, a side cut away as the holes benchmark cuts): need
+    20 / 10 / 5 → recall@1 % of the cut side 0.53 / 0.61 / 0.65; at 5 and 10 no view of the
+    robustness protocol (10 vehicles, 50 … 1 %) fires.
     """
     z, y = points[:, 2], points[:, 1]
     length = float(np.ptp(points[:, 0]))
@@ -168,7 +160,7 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
     tops = np.array([np.percentile(ys[bounds[i]:bounds[i + 1]], 95) if full[i] else -np.inf for i in range(nb)])
     peak = float(tops.max())
     for edge, other, z_edge in ((-1, 0, hi), (0, -1, lo)):
-        if tops[edge] >= peak - tol and tops[other] < tops[edge] - tol:
+        if tops[edge] >= peak - tol and tops[other] < tops[edge] - 2 * tol:
             return float(z_edge)
     return None
 
