@@ -320,6 +320,12 @@ class PriorConfig(_Stage):
         "every measured point stays in the output"
     )
     clean_k: int = Field(16, ge=3, description="neighbours whose plane a point is measured against")
+    clean_max_spacing: float = Field(
+        0.02, gt=0, description="canonical units; no outlier pass on an observation sparser than this (two spacings "
+        "beyond the 16 cm a ghost lies off the glass, median, tune split; robustness from 1 %, tune, all six "
+        "families, 71 vehicles: F@5cm 0.571 -> 0.587, from 10 % and 100 % unchanged; 0.015 / 0.0175 / 0.03 the same "
+        "within 0.002)"
+    )
     clean_off_plane: float = Field(2.0, gt=0, description="in observed spacings: a point farther off its neighbours' plane is left out of the fit")
     clean_isolation: float = Field(3.0, gt=1, description="a point whose mean distance to its neighbours is this many times theirs to their own is left out of the fit")
     conform: bool = Field(True, description="move body samples along their normal onto the surface the nearby observation shows")

@@ -295,9 +295,13 @@ class PriorCompleter:
         # the body fit and the mirror image (:mod:`._clean`); every measured point is still
         # in the output, and all of them count as observed where generated points may go and
         # which surface the body conforms to (flagged edges carry the shape there: on the tune
-        # split's segmented vehicles, anchoring on the clean points only read F@5 cm −0.010)
+        # split's segmented vehicles, anchoring on the clean points only read F@5 cm −0.010).
+        # Not on a sparse observation: a ghost stands out when it lies more than two spacings
+        # off its neighbours' plane, and where that is farther than ghosts lie (a median 16 cm
+        # ≈ 0.035 of a 4.6 m car, tune split) the pass finds few of them and flags real points
+        # on the curved patches its 16 neighbours span (`clean_max_spacing`)
         fit = p
-        if cfg.clean:
+        if cfg.clean and observed <= cfg.clean_max_spacing:
             off = off_surface(p, observed, k=cfg.clean_k, off_plane=cfg.clean_off_plane,
                               isolation=cfg.clean_isolation, tree=tree)
             if len(p) - off.sum() >= 20:
