@@ -291,6 +291,22 @@ def test_ghost_returns_are_left_out_of_the_fit_and_kept_in_the_output(garage_sce
     assert np.mean(better) > 0
 
 
+def test_a_sparse_view_keeps_every_point_in_the_fit():
+    """Two observed spacings off the neighbours' plane is farther than a ghost lies when
+    the view is sparse: there the outlier pass would only flag real points on the curved
+    patches its neighbours span, so it is skipped; a dense view still gets it."""
+    for seed in (1, 2, 3):
+        for n, sparse in ((300, True), (6000, False)):
+            pv = make_partial_vehicle(seed, view="aisle", points=n)
+            can, t = normalize(pv.points)
+            assert (observed_spacing(can) > PriorConfig().clean_max_spacing) == sparse
+            done = get_completer().complete(can)
+            assert ("outliers_ignored" not in done.info) == sparse
+            if sparse:  # forced on, the pass flags some (this generator makes no ghosts, 5 mm noise)
+                forced = get_completer(CompleteConfig(prior=PriorConfig(clean_max_spacing=10.0))).complete(can)
+                assert forced.info["outliers_ignored"] > 0
+
+
 def test_confidence_ranks_generated_points_by_their_true_error(garage_vehicles):
     """Per vehicle, the generated points' confidence against their distance to the true
     surface: rank-correlated (Spearman), the confident half the more precise, and the
