@@ -41,11 +41,15 @@ class ClassicalSegmenter:
     def segment(self, bev: BEVImage) -> list[InstanceMask]:
         labels = self.label_image(bev)
         out = []
-        for lab in range(1, int(labels.max()) + 1):
-            mask = labels == lab
-            if not mask.any():
+        # each label read inside its bounding box (a whole-image pass per label was 5 ms,
+        # half the stage at 10 M points); the masks handed on are whole-image, as before
+        for lab, box in enumerate(ndi.find_objects(labels), start=1):
+            if box is None:
                 continue
-            out.append(InstanceMask(mask, _fill_score(mask), self.name))
+            sub = labels[box] == lab
+            mask = np.zeros(labels.shape, bool)
+            mask[box] = sub
+            out.append(InstanceMask(mask, _fill_score(sub, (box[0].start, box[1].start)), self.name))
         return out
 
     def label_image(self, bev: BEVImage) -> np.ndarray:
@@ -554,8 +558,10 @@ def _pillars(bev: BEVImage, res: float, cfg: ClassicalSegmenterConfig) -> np.nda
     return out
 
 
-def _fill_score(mask: np.ndarray) -> float:
-    pts = np.argwhere(mask)[:, ::-1].astype(np.float32)
+def _fill_score(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> float:
+    """Share of the mask's minimum-area rectangle it fills; ``origin``: the (row, column) of
+    the mask's first pixel in the image (the rectangle is fitted in image coordinates)."""
+    pts = (np.argwhere(mask) + origin)[:, ::-1].astype(np.float32)
     if len(pts) < 3:
         return 0.0
     (_, _), (w, h), _ = cv2.minAreaRect(pts)
