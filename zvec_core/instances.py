@@ -144,11 +144,12 @@ def footprint(xy: np.ndarray) -> tuple[float, float, tuple[float, float], float]
     return float(w), float(h), (float(c[0]), float(c[1])), float(angle % 180.0)
 
 
-def instance_stats(xyz: np.ndarray, ground: Plane, config: FilterConfig) -> InstanceStats:
-    """Eq. 2's quantities for one instance's points (local frame)."""
+def instance_stats(xyz: np.ndarray, ground: Plane, config: FilterConfig,
+                   fp: tuple | None = None) -> InstanceStats:
+    """Eq. 2's quantities for one instance's points (local frame); ``fp``: their
+    :func:`footprint` in the levelled frame when already known."""
     h = ground.height(xyz)
-    xy = xyz @ leveling_rotation(ground.normal)[:2].T
-    length, width, centre, yaw = footprint(xy)
+    length, width, centre, yaw = fp if fp is not None else footprint(xyz @ leveling_rotation(ground.normal)[:2].T)
     n = len(xyz)
     return InstanceStats(
         n_points=n,
@@ -273,8 +274,10 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     rot = leveling_rotation(ground.normal)[:2].T
     split = []
     for idx, score in lifted:
-        split += [(part, score, instance_stats(xyz[part], ground, config))
-                  for part in _split_wide(xyz[idx] @ rot, idx, config)]
+        xy = xyz[idx] @ rot
+        fp = footprint(xy)  # (the split's and, when it stays whole, the instance's)
+        split += [(part, score, instance_stats(xyz[part], ground, config, fp if part is idx else None))
+                  for part in _split_wide(xy, idx, config, fp=fp)]
     if config.row_gap > 0:
         split = _part_across_row(xyz, split, ground, rot, config)
     if config.join_max_gap > 0:
@@ -689,7 +692,8 @@ def _gap_beside(u: np.ndarray, config: FilterConfig) -> tuple[float, np.ndarray]
     return best
 
 
-def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: int = 2) -> list[np.ndarray]:
+def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: int = 2,
+                fp: tuple | None = None) -> list[np.ndarray]:
     """``idx`` as it is, or in pieces if its footprint is wider than ``w_max`` or longer than
     ``l_max`` and a gap crosses it: along each rectangle axis, the emptiest 5 cm slice in
     the middle 70 % (at most 15 % of the median slice's points) with ≥ ``w_min`` of
@@ -697,10 +701,11 @@ def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: in
     vehicle widths long and shallower than ``end_pair_max_depth`` (the ends of two vehicles
     side by side) is parted too, at a nearly empty slice (``end_pair_gap``): on levels of
     tune's ranges with 5.9–6.0 m vans and pickups only, 6 of 40 vehicles were merged this
-    way, none after (found 28 → 38)."""
+    way, none after (found 28 → 38). ``fp``: the footprint of ``xy`` when already known;
+    ``idx`` itself is returned when it stays whole."""
     if depth == 0 or len(xy) < 2 * config.n_min:
         return [idx]
-    length, width, _, angle = footprint(xy)
+    length, width, _, angle = fp if fp is not None else footprint(xy)
     too_big = width > config.w_max or length > config.l_max
     # or the ends of two vehicles side by side seen from the aisle (long vans nose out of
     # their bays): two widths long, shallow — parted only at an empty gap
