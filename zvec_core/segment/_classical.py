@@ -658,7 +658,11 @@ def _merge(pieces: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.
     for (a, b) in shared:
         heapq.heappush(heap, (*key(a, b), a, b))
     labs_list = list(items)
-    tree = cKDTree(np.array([items[lab].hull.mean(axis=0) for lab in labs_list]))
+    # each piece's hull centre and whether it is still a piece of its own, in label order
+    centres = np.array([items[lab].hull.mean(axis=0) for lab in labs_list])
+    alive = np.ones(len(labs_list), bool)
+    slot = {lab: i for i, lab in enumerate(labs_list)}
+    tree = cKDTree(centres)
     for i, j in tree.query_pairs(reach):
         a, b = labs_list[i], labs_list[j]
         if (min(a, b), max(a, b)) not in shared:
@@ -685,11 +689,14 @@ def _merge(pieces: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.
             neighbours[c].add(la)
         neighbours[la].discard(lb)
         centre = a.hull.mean(axis=0)
-        for other in items.values():
-            if other.alive and other.label != la and np.linalg.norm(other.hull.mean(0) - centre) <= reach:
-                st, kk = key(la, other.label)
-                if st == 0 or kk <= max_gap:
-                    heapq.heappush(heap, (st, kk, la, other.label))
+        centres[slot[la]] = centre
+        alive[slot[lb]] = False
+        near = alive & (np.hypot(*(centres - centre).T) <= reach)
+        near[slot[la]] = False
+        for i in np.flatnonzero(near):
+            st, kk = key(la, labs_list[i])
+            if st == 0 or kk <= max_gap:
+                heapq.heappush(heap, (st, kk, la, labs_list[i]))
 
     def root(lab: int) -> int:
         while parent[lab] != lab:
