@@ -569,10 +569,10 @@ def _fill_score(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> float:
 
 
 class _Piece:
-    __slots__ = ("label", "hull", "area", "alive")
+    __slots__ = ("label", "hull", "area")
 
     def __init__(self, label, hull, area):
-        self.label, self.hull, self.area, self.alive = label, hull, area, True
+        self.label, self.hull, self.area = label, hull, area
 
 
 def _shared_boundaries(labels: np.ndarray) -> dict[tuple[int, int], int]:
@@ -658,7 +658,8 @@ def _merge(pieces: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.
     for (a, b) in shared:
         heapq.heappush(heap, (*key(a, b), a, b))
     labs_list = list(items)
-    # each piece's hull centre and whether it is still a piece of its own, in label order
+    # each piece's hull centre and whether it is still a piece of its own (not merged into
+    # another), in label order
     centres = np.array([items[lab].hull.mean(axis=0) for lab in labs_list])
     alive = np.ones(len(labs_list), bool)
     slot = {lab: i for i, lab in enumerate(labs_list)}
@@ -672,14 +673,14 @@ def _merge(pieces: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.
     while heap:
         stage, k, la, lb = heapq.heappop(heap)
         a, b = items[la], items[lb]
-        if not (a.alive and b.alive) or (stage, k) != key(la, lb) or not fits(a, b):
+        if not (alive[slot[la]] and alive[slot[lb]]) or (stage, k) != key(la, lb) or not fits(a, b):
             continue
         a.hull = cv2.convexHull(np.concatenate([a.hull, b.hull]).astype(np.float32)).reshape(-1, 2)
         a.area += b.area
-        b.alive = False
+        alive[slot[lb]] = False
         parent[lb] = la
         for c in neighbours.pop(lb):  # b's boundaries become a's
-            if c == la or not items[c].alive:
+            if c == la or not alive[slot[c]]:
                 continue
             pab = (min(lb, c), max(lb, c))
             pac = (min(la, c), max(la, c))
@@ -690,7 +691,6 @@ def _merge(pieces: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.
         neighbours[la].discard(lb)
         centre = a.hull.mean(axis=0)
         centres[slot[la]] = centre
-        alive[slot[lb]] = False
         near = alive & (np.hypot(*(centres - centre).T) <= reach)
         near[slot[la]] = False
         for i in np.flatnonzero(near):
