@@ -345,6 +345,30 @@ def test_confidence_ranks_generated_points_by_their_true_error(garage_vehicles):
     assert max(gaps) < 0.15, gaps
 
 
+def test_a_garage_vehicle_cut_at_its_centre_line_takes_its_plane_at_the_crown(garage_vehicles):
+    """Garage vehicles with the side nearer the scanner cut away at the middle of their
+    width (as ``benchmarks.holes`` cuts): each half left stands at its full height, highest
+    at the cut, and takes its plane there, even where the far shoulder falls off by only 3–6 %
+    of the length (the pickup here: a flat load bed); the whole views take none."""
+    from benchmarks.holes import cut
+    from zvec_core.config import NormalizeConfig
+
+    rng = np.random.default_rng(0)
+    recalls = []
+    for pts, _ in garage_vehicles:
+        if len(pts) < 2000:
+            continue
+        can, _ = normalize(pts)
+        can = can / np.ptp(can[:, 0])
+        assert crown_edge(can) is None
+        removed = cut(can, "side", rng)
+        half, t = normalize(can[~removed], NormalizeConfig(input_frame="y_up"))
+        done = get_completer().complete(half)
+        assert done.info.get("symmetry") == "crown at the view's edge"
+        recalls.append(np.mean(cKDTree(t.inverse(done.points)).query(can[removed])[0] <= 0.01))
+    assert len(recalls) >= 6 and np.mean(recalls) > 0.7, recalls
+
+
 def test_a_view_cut_off_at_one_end_is_extended_there(garage_vehicles):
     """A vehicle seen at one end with that end's quarter cut away (a neighbour, a pillar):
     the section left there is no end face (nothing between the side panels), and the view

@@ -130,10 +130,17 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
     or more (and 0.2 % of the view's) has one: a 95th percentile of fewer is their highest
     stray, a sparse view has none, and an edge where the view thins out is no place where
     it stopped. None unless both edges and four in five strips have a roof, one edge's is
-    within ``tol`` of the highest and the other edge's lies below it by more than ``2 tol``,
-    and None when twice the view's width would be wider than a vehicle of its length can be
+    within ``tol`` of the highest and the other edge's lies below it by more than ``2 tol``
+    — or by more than ``tol`` where twice the view's width is no wider than a vehicle of its
+    height can be (``_MAX_SPAN_PER_HEIGHT``: such a view cannot be a whole width, so a smaller
+    fall to its far shoulder, a flat load bed or a boxy roof, is enough) — and None when twice
+    the view's width would be wider than a vehicle of its length and of its height can be
     (``_body.MAX_SPAN_PER_LENGTH``): the view is then of the whole width, its roof flat or a part
     of it cut away (a hole at one shoulder leaves the roof highest at the other edge).
+    The smaller fall only for the narrow views: with it for every view (``tol`` throughout),
+    whole side views of the first generator whose far shoulder reads 3–6 % lower passed for
+    halves (CD-L1 0.15× → 0.25×); with it for the narrow ones, those rows are unchanged and
+    tune side cuts read recall@1 % 0.608 → 0.686.
     On the tune split (garage vehicles, a side cut away as the holes benchmark cuts): need
     20 / 10 / 5 → recall@1 % of the cut side 0.53 / 0.61 / 0.65; at 5 and 10 no view of the
     robustness protocol (10 vehicles, 50 … 1 %) fires.
@@ -144,7 +151,8 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
     lo, hi = np.percentile(z, [0.2, 99.8])
     nb = int((hi - lo) / max(w, 1e-9))
     y_lo, y_hi = np.percentile(y, [0.5, 99.5])
-    if nb < 5 or (2 * (hi - lo) > MAX_SPAN_PER_LENGTH * length and 2 * (hi - lo) > _MAX_SPAN_PER_HEIGHT * (y_hi - y_lo)):
+    relaxed = 2 * (hi - lo) <= _MAX_SPAN_PER_HEIGHT * (y_hi - y_lo)
+    if nb < 5 or (2 * (hi - lo) > MAX_SPAN_PER_LENGTH * length and not relaxed):
         return None
     need = max(need, int(0.002 * len(points)))
     edges = np.r_[lo, lo + w * (np.arange(1, nb) + 0.5 * ((hi - lo) / w - nb)), hi]
@@ -160,7 +168,7 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
     tops = np.array([np.percentile(ys[bounds[i]:bounds[i + 1]], 95) if full[i] else -np.inf for i in range(nb)])
     peak = float(tops.max())
     for edge, other, z_edge in ((-1, 0, hi), (0, -1, lo)):
-        if tops[edge] >= peak - tol and tops[other] < tops[edge] - 2 * tol:
+        if tops[edge] >= peak - tol and tops[other] < tops[edge] - (tol if relaxed else 2 * tol):
             return float(z_edge)
     return None
 
