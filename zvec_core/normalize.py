@@ -106,29 +106,20 @@ def _refine_with_rectangle(q: np.ndarray, d: np.ndarray) -> np.ndarray:
     return -snapped if snapped[0] < 0 else snapped
 
 
-def _refine_by_sharpness(q: np.ndarray, d: np.ndarray, *, span_deg: float = 6.0,
-                         step_deg: float = 0.1, bin_m: float = 0.01, max_points: int = 20000,
-                         ) -> np.ndarray:
-    """Turn heading ``d`` by the angle within ±``span_deg`` at which the points' projections
-    on the heading and across it are sharpest (the largest sum of squared counts of
-    ``bin_m`` bins): a vehicle's sides and end faces are planes along and across it, and
-    each projects onto a narrow peak only when aligned. Then the 90° and +X rules.
+# the sharpness search's bin: 1 cm on a 4.6 m car, as a share of the points' largest extent
+# so that a view in metres and the same view scaled to unit length (the Waymo partials,
+# GenPC's inputs) get one heading
+_BIN_PER_EXTENT = 0.01 / 4.6
 
-    The minimum-area rectangle (:func:`_refine_with_rectangle`) is set by a few hull points
-    (a mirror, a ghost, a wheel stop): on the second generator's tune split its heading was
-    off by a median 1.45° (p80 2.8°) from the truth's long axis — 6 cm across at the ends of
-    a 4.6 m car, which the mirror image and the body then double; this peak search: 0.17°
-    (p80 0.34°). Vectorised: every angle's bins in one bincount."""
-    n = len(q)
-    if n > max_points:
-        q = q[np.random.default_rng(0).choice(n, max_points, replace=False)]
-    q = q - q.mean(axis=0)
-    base = math.atan2(d[1], d[0])
-    angles = base + np.radians(np.arange(-span_deg, span_deg + 1e-9, step_deg))
+
+def _sharpness(q: np.ndarray, angles: np.ndarray, bin_size: float) -> np.ndarray:
+    """Per angle: the sum of squared counts of ``bin_size`` bins of the points' projections on
+    the direction at that angle and across it (vectorised: every angle's bins in one
+    bincount)."""
     c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]
     score = np.zeros(len(angles))
     for proj in (c * q[None, :, 0] + s * q[None, :, 1], -s * q[None, :, 0] + c * q[None, :, 1]):
-        b = np.floor((proj - proj.min(axis=1, keepdims=True)) / bin_m).astype(np.int64)
+        b = np.floor((proj - proj.min(axis=1, keepdims=True)) / bin_size).astype(np.int64)
         width = int(b.max()) + 1
         keys = (b + width * np.arange(len(angles))[:, None]).ravel()
         if width > 4 * len(q):  # far more bins than points (a long object, few points): count the filled ones
@@ -137,7 +128,57 @@ def _refine_by_sharpness(q: np.ndarray, d: np.ndarray, *, span_deg: float = 6.0,
         else:
             counts = np.bincount(keys, minlength=width * len(angles)).reshape(len(angles), width)
             score += (counts.astype(np.float64) ** 2).sum(axis=1)
-    a = float(angles[int(np.argmax(score))])
+    return score
+
+
+def _refine_by_sharpness(q: np.ndarray, d: np.ndarray, *, span_deg: float = 15.0,
+                         near_deg: float = 6.0, far_gain: float = 0.05, coarse_deg: float = 0.25,
+                         step_deg: float = 0.05, bin_per_extent: float = _BIN_PER_EXTENT,
+                         max_points: int = 20000) -> np.ndarray:
+    """Turn heading ``d`` by the angle within ±``span_deg`` at which the points' projections
+    on the heading and across it are sharpest (the largest sum of squared counts of bins
+    ``bin_per_extent`` of the points' largest extent wide): a vehicle's sides and end faces
+    are planes along and across it, and each projects onto a narrow peak only when aligned.
+    An angle more than ``near_deg`` from ``d`` is taken only when it is sharper by more
+    than ``far_gain`` than the sharpest within ``near_deg``: a few hundred noisy points
+    (sparse, σ 1.2 cm) project onto no peak at any angle, and their sharpness varies by
+    ± 3 % at random (on the tune split's halves with such noise, one sparse estate's end
+    view went 8.6° off without this rule, 2.0° with it; 2 / 5 / 10 % alike). Searched every
+    ``coarse_deg``, then every ``step_deg`` within one coarse step of the best. Then the
+    90° and +X rules.
+
+    The minimum-area rectangle (:func:`_refine_with_rectangle`) is set by a few hull points
+    (a mirror, a ghost, a wheel stop): on the second generator's tune split its heading was
+    off by a median 1.45° (p80 2.8°) from the truth's long axis — 6 cm across at the ends of
+    a 4.6 m car, which the mirror image and the body then double; this peak search: 0.17°
+    (p80 0.34°). Half a vehicle (one side cut away at its centre line, as
+    ``benchmarks.holes`` cuts) puts the rectangle off by up to 12° (a van's half: its
+    principal axes 11° off): searched within ±6° every 0.1°, the tune split's 71 such halves
+    were off by up to 5.5° (p90 0.64°; a van's far wall then lands 10 cm off), within ±15°
+    coarse to fine 0.69° (p90 0.42°), whole garage vehicles median 0.089° → 0.065°, in about
+    two thirds of the time (report split, judged after: halves up to 14.7° → 5.5°, p90
+    3.7° → 0.70°; whole vehicles median 0.073° → 0.079°, p90 0.26° → 0.23°). The bin was
+    1 cm in input units before: 4.6 cm on a car scaled to unit length. With the tune
+    halves noised (σ 1.2 cm, as the Waymo partials' local-plane residuals, 0.0015–0.0041 of
+    the length) and thinned to 2 000 / 600 points, the median error of the side halves
+    with the 1 cm-share bin 0.22° / 0.41° (4.6 cm and ±6°: 1.13° / 1.00°); the worst end
+    half at 600 points 5.4° (6.0°). On the sparsest real halves it is no better: views of
+    200–600 points of the real side cuts moved 0.5–0.7° (README, Completion)."""
+    n = len(q)
+    if n > max_points:
+        q = q[np.random.default_rng(0).choice(n, max_points, replace=False)]
+    q = q - q.mean(axis=0)
+    bin_size = bin_per_extent * max(float(np.ptp(q, axis=0).max()), 1e-12)
+    base = math.atan2(d[1], d[0])
+    coarse = base + np.radians(np.arange(-span_deg, span_deg + 1e-9, coarse_deg))
+    score = _sharpness(q, coarse, bin_size)
+    near = np.abs(coarse - base) <= math.radians(near_deg)
+    i_near = int(np.flatnonzero(near)[np.argmax(score[near])])
+    i_all = int(np.argmax(score))
+    a = float(coarse[i_all if score[i_all] > (1 + far_gain) * score[i_near] else i_near])
+    k = math.ceil(coarse_deg / step_deg - 1e-9)
+    fine = a + np.radians(step_deg * np.arange(-k, k + 1))
+    a = float(fine[int(np.argmax(_sharpness(q, fine, bin_size)))])
     best, other = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
     if np.ptp(q @ best) < np.ptp(q @ other):
         best = other

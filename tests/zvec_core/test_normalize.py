@@ -131,6 +131,35 @@ def test_heading_refined_on_garage_partials_of_the_second_generator():
     assert np.median(errors) < 0.5 * np.median(rectangle), (np.median(errors), np.median(rectangle))
 
 
+def test_half_a_garage_vehicle_keeps_its_heading_in_metres_and_at_unit_length():
+    """Garage vehicles with one side cut away at their centre line (as ``benchmarks.holes``
+    cuts; a neighbour or the scanner's shadow hides it): half a vehicle's principal axes and
+    rectangle can be 10° off, and the peak search, within ±15° of them, still finds the long
+    axis (within ±6° one estate's half was 2.1° off). The same half in metres and scaled to
+    unit length (as the Waymo partials come) gets the same heading: the bins are a share of
+    its extent."""
+    from benchmarks.holes import cut
+    from zvec_core.synth._level import make_level
+    from zvec_core.synth.splits import split_scenes
+
+    g = make_level(split_scenes("tune", 1, bays=6)[0].config)
+    rng = np.random.default_rng(0)
+    errors = []
+    for v in g.vehicles:
+        if v["n_points"] < 2000:
+            continue
+        whole, t0 = normalize(g.cloud.xyz[g.label == v["id"]])
+        half = whole[~cut(whole, "side", rng)]
+        angles = []
+        for scale in (1.0, t0.scale):
+            _, t = normalize(half * scale, NormalizeConfig(input_frame="y_up"))
+            x = t.forward(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]))
+            angles.append(np.degrees(np.arctan2(*(x[1] - x[0])[[2, 0]])))
+        assert abs(angles[0] - angles[1]) < 0.1, angles
+        errors.append(abs((angles[0] + 90) % 180 - 90))
+    assert len(errors) >= 6 and max(errors) < 1.0, errors
+
+
 def test_ground_height_and_long_axis_in_both_frames(rng):
     """The floor under a vehicle in canonical y, and canonical +X in the input frame, checked
     against the transform itself on a tilted floor."""
