@@ -20,6 +20,7 @@ a vehicle (:func:`vehicle_confidence`).
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -30,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from .bev import BODY_BAND, BEVImage, gather_csr, leveling_rotation
 from .complete._clean import observed_spacing, off_surface
-from .config import FilterConfig
+from .config import FilterConfig, worker_threads
 from .preprocess import Plane, voxel_keys
 from .segment import InstanceMask
 
@@ -272,20 +273,26 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     # one instance too wide or too long for a vehicle is tried as two, at the emptiest gap
     # (two neighbours joined through their mirrors, nose to nose across a wheel stop)
     rot = leveling_rotation(ground.normal)[:2].T
-    split = []
-    for idx, score in lifted:
+
+    def parts(lift):
+        idx, score = lift
         xy = xyz[idx] @ rot
         fp = footprint(xy)  # (the split's and, when it stays whole, the instance's)
-        split += [(part, score, instance_stats(xyz[part], ground, config, fp if part is idx else None))
-                  for part in _split_wide(xy, idx, config, fp=fp)]
+        return [(part, score, instance_stats(xyz[part], ground, config, fp if part is idx else None))
+                for part in _split_wide(xy, idx, config, fp=fp)]
+
+    # each mask on its own (in threads: numpy, OpenCV and the KD-tree release the GIL)
+    with ThreadPoolExecutor(max_workers=max(1, min(worker_threads(), len(lifted)))) as pool:
+        split = [t for each in pool.map(parts, lifted) for t in each]
     if config.row_gap > 0:
         split = _part_across_row(xyz, split, ground, rot, config)
     if config.join_max_gap > 0:
         split = _join_ends(xyz, split, ground, rot, config, bev)
     split = _join_halves(xyz, split, ground, config)
     split.sort(key=lambda t: -len(t[0]))
-    out = []
-    for k, (idx, score, stats) in enumerate(split):
+
+    def instance(k: int) -> Instance:  # (reads the other pieces, changes only its own)
+        idx, score, stats = split[k]
         if is_end_view(stats, config) or _alone_end_view(xyz, rot, split, k, config):
             stats.view = "end"
         reason = check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config, stats.yaw_deg,
@@ -297,8 +304,10 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
             trimmed = _trim_side_sliver(xyz, idx, ground, rot, stats, config)
             if trimmed is not None:
                 idx, stats = trimmed
-        out.append(Instance(k, idx, float(score), stats, reason is None, reason,
-                            vehicle_confidence(stats, config)))
+        return Instance(k, idx, float(score), stats, reason is None, reason, vehicle_confidence(stats, config))
+
+    with ThreadPoolExecutor(max_workers=max(1, min(worker_threads(), len(split)))) as pool:
+        out = list(pool.map(instance, range(len(split))))
     _refuse_overlapping(out)
     if config.min_relative_density > 0:
         _refuse_sparse_fragments(out, config.min_relative_density)
@@ -310,11 +319,15 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
 def _give_back_off_surface(xyz: np.ndarray, instances: list[Instance], voxel: float) -> None:
     """Take (in place) each accepted instance's returns off its surface
     (:func:`_off_surface_returns`) out of it, counted in ``stats.off_surface``: they go back
-    to the background."""
-    for inst in instances:
-        if not inst.accepted:
-            continue
-        off = _off_surface_returns(xyz[inst.indices], voxel)
+    to the background. The instances are tested in ``worker_threads()`` threads (the
+    KD-tree's build and queries and numpy's sorts release the GIL; each instance's test is
+    its own, so the result does not depend on the threads)."""
+    accepted = [inst for inst in instances if inst.accepted]
+    if not accepted:
+        return
+    with ThreadPoolExecutor(max_workers=max(1, min(worker_threads(), len(accepted)))) as pool:
+        offs = list(pool.map(lambda inst: _off_surface_returns(xyz[inst.indices], voxel), accepted))
+    for inst, off in zip(accepted, offs):
         if off.any():
             inst.indices = inst.indices[~off]
             inst.stats.n_points = len(inst.indices)

@@ -63,6 +63,24 @@ def test_pseudo_colour_matches_the_paper():
     assert rgb[0, 3].tolist() == [0, 0, 0]  # empty
 
 
+def test_the_filter_gives_the_same_instances_on_one_thread_and_on_two(segmented, monkeypatch):
+    """The filter works on the masks and the accepted instances in ``worker_threads()``
+    threads; each piece's work is its own, so one thread and two give the same instances,
+    reasons, statistics and confidences."""
+    g, cleaned, rec, bev = segmented
+    masks = get_segmenter(SegmentConfig()).segment(bev)
+    runs = []
+    for workers in ("1", "2"):
+        monkeypatch.setenv("ZVEC_WORKERS", workers)
+        runs.append(lift_and_filter(cleaned.xyz, bev, masks, rec.ground))
+    one, two = runs
+    assert len(one) == len(two) and sum(i.accepted for i in one) >= 8
+    for a, b in zip(one, two):
+        np.testing.assert_array_equal(a.indices, b.indices)
+        assert (a.id, a.accepted, a.reason, a.confidence, a.stats) == (b.id, b.accepted, b.reason, b.confidence, b.stats)
+    assert any(i.stats.off_surface for i in one if i.accepted)  # (the ghost pass ran)
+
+
 def test_rasteriser_levels_a_tilted_ground(rng):
     n = np.array([0.03, -0.02, 1.0])
     n /= np.linalg.norm(n)
