@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 from scipy import ndimage as ndi
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 from skimage.feature import peak_local_max
 from skimage.segmentation import watershed
 
@@ -646,9 +647,8 @@ def _merge(pieces: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.
         wa, wb = width_of(a.hull), width_of(b.hull)
         return wide <= max(wa, wb) + cfg.merge_max_widen or max(wa, wb) < cfg.merge_sliver_width
 
-    def gap(a: _Piece, b: _Piece) -> float:
-        d, _ = cKDTree(a.hull).query(b.hull, k=1)
-        return float(d.min())
+    def gap(a: _Piece, b: _Piece) -> float:  # (hulls of tens of vertices: all pairs beat a KD-tree)
+        return float(cdist(a.hull, b.hull).min())
 
     def key(a: int, b: int) -> tuple[int, float]:
         k = shared.get((min(a, b), max(a, b)), 0)
