@@ -312,26 +312,38 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     if config.min_relative_density > 0:
         _refuse_sparse_fragments(out, config.min_relative_density)
     if config.ghost_voxel > 0:
-        _give_back_off_surface(xyz, out, config.ghost_voxel)
+        _give_back_off_surface(xyz, out, ground, config)
     return out
 
 
-def _give_back_off_surface(xyz: np.ndarray, instances: list[Instance], voxel: float) -> None:
+def _give_back_off_surface(xyz: np.ndarray, instances: list[Instance], ground: Plane,
+                           config: FilterConfig) -> None:
     """Take (in place) each accepted instance's returns off its surface
     (:func:`_off_surface_returns`) out of it, counted in ``stats.off_surface``: they go back
-    to the background. The instances are tested in ``worker_threads()`` threads (the
-    KD-tree's build and queries and numpy's sorts release the GIL; each instance's test is
-    its own, so the result does not depend on the threads)."""
+    to the background, and the instance's statistics and confidence are those of the points
+    it keeps (a handful of ghosts beyond an end made one vehicle of the 10 M-point benchmark
+    garage read 0.37 m longer than what was left of it). The instances are tested in
+    ``worker_threads()`` threads (the KD-tree's build and queries and numpy's sorts release the
+    GIL; each instance's test is its own, so the result does not depend on the threads)."""
     accepted = [inst for inst in instances if inst.accepted]
     if not accepted:
         return
+
+    def give_back(inst: Instance) -> tuple[np.ndarray, InstanceStats | None]:
+        off = _off_surface_returns(xyz[inst.indices], config.ghost_voxel)
+        if not off.any():
+            return off, None
+        kept = inst.indices[~off]
+        update = {"view": inst.stats.view, "detached": inst.stats.detached, "off_surface": int(off.sum())}
+        return off, instance_stats(xyz[kept], ground, config).model_copy(update=update)
+
     with ThreadPoolExecutor(max_workers=max(1, min(worker_threads(), len(accepted)))) as pool:
-        offs = list(pool.map(lambda inst: _off_surface_returns(xyz[inst.indices], voxel), accepted))
-    for inst, off in zip(accepted, offs):
-        if off.any():
+        done = list(pool.map(give_back, accepted))
+    for inst, (off, stats) in zip(accepted, done):
+        if stats is not None:
             inst.indices = inst.indices[~off]
-            inst.stats.n_points = len(inst.indices)
-            inst.stats.off_surface = int(off.sum())
+            inst.stats = stats
+            inst.confidence = vehicle_confidence(stats, config)
 
 
 # the completer's outlier pass (:func:`.complete._clean.off_surface`: two spacings off the

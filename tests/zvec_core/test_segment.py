@@ -81,6 +81,24 @@ def test_the_filter_gives_the_same_instances_on_one_thread_and_on_two(segmented,
     assert any(i.stats.off_surface for i in one if i.accepted)  # (the ghost pass ran)
 
 
+def test_an_instance_reads_the_statistics_of_the_points_it_keeps(segmented):
+    """The ghost pass gives an accepted instance's returns off its surface back to the
+    background; its length, width, height and confidence are then those of what it keeps."""
+    from zvec_core.config import FilterConfig
+    from zvec_core.instances import instance_stats, vehicle_confidence
+
+    g, cleaned, rec, bev = segmented
+    found = lift_and_filter(cleaned.xyz, bev, get_segmenter(SegmentConfig()).segment(bev), rec.ground)
+    ghosted = [i for i in found if i.accepted and i.stats.off_surface]
+    assert len(ghosted) >= 5
+    for i in ghosted:
+        fresh = instance_stats(cleaned.xyz[i.indices], rec.ground, FilterConfig())
+        assert i.stats == fresh.model_copy(update={"view": i.stats.view, "detached": i.stats.detached,
+                                                   "off_surface": i.stats.off_surface})
+        assert i.confidence == vehicle_confidence(i.stats, FilterConfig())
+        assert fresh.n_points == len(i.indices)
+
+
 def test_rasteriser_levels_a_tilted_ground(rng):
     n = np.array([0.03, -0.02, 1.0])
     n /= np.linalg.norm(n)
