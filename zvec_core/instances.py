@@ -281,9 +281,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         return [(part, score, instance_stats(xyz[part], ground, config, fp if part is idx else None))
                 for part in _split_wide(xy, idx, config, fp=fp)]
 
-    # each mask on its own (in threads: numpy, OpenCV and the KD-tree release the GIL)
-    with ThreadPoolExecutor(max_workers=max(1, min(worker_threads(), len(lifted)))) as pool:
-        split = [t for each in pool.map(parts, lifted) for t in each]
+    split = [t for each in _in_threads(parts, lifted) for t in each]  # each mask on its own
     if config.row_gap > 0:
         split = _part_across_row(xyz, split, ground, rot, config)
     if config.join_max_gap > 0:
@@ -306,8 +304,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
                 idx, stats = trimmed
         return Instance(k, idx, float(score), stats, reason is None, reason, vehicle_confidence(stats, config))
 
-    with ThreadPoolExecutor(max_workers=max(1, min(worker_threads(), len(split)))) as pool:
-        out = list(pool.map(instance, range(len(split))))
+    out = _in_threads(instance, list(range(len(split))))
     _refuse_overlapping(out)
     if config.min_relative_density > 0:
         _refuse_sparse_fragments(out, config.min_relative_density)
@@ -316,15 +313,22 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     return out
 
 
+def _in_threads(fn, items: list) -> list:
+    """``[fn(x) for x in items]``, in ``worker_threads()`` threads (the filter's per-piece work:
+    numpy, OpenCV and the KD-tree release the GIL; each call's result is its own, so the
+    result does not depend on the threads)."""
+    with ThreadPoolExecutor(max_workers=max(1, min(worker_threads(), len(items)))) as pool:
+        return list(pool.map(fn, items))
+
+
 def _give_back_off_surface(xyz: np.ndarray, instances: list[Instance], ground: Plane,
                            config: FilterConfig) -> None:
     """Take (in place) each accepted instance's returns off its surface
     (:func:`_off_surface_returns`) out of it, counted in ``stats.off_surface``: they go back
     to the background, and the instance's statistics and confidence are those of the points
     it keeps (a handful of ghosts beyond an end made one vehicle of the 10 M-point benchmark
-    garage read 0.37 m longer than what was left of it). The instances are tested in
-    ``worker_threads()`` threads (the KD-tree's build and queries and numpy's sorts release the
-    GIL; each instance's test is its own, so the result does not depend on the threads)."""
+    garage read 0.37 m longer than what was left of it). The instances are tested in threads
+    (:func:`_in_threads`)."""
     accepted = [inst for inst in instances if inst.accepted]
     if not accepted:
         return
@@ -333,12 +337,10 @@ def _give_back_off_surface(xyz: np.ndarray, instances: list[Instance], ground: P
         off = _off_surface_returns(xyz[inst.indices], config.ghost_voxel)
         if not off.any():
             return off, None
-        kept = inst.indices[~off]
-        update = {"view": inst.stats.view, "detached": inst.stats.detached, "off_surface": int(off.sum())}
-        return off, instance_stats(xyz[kept], ground, config).model_copy(update=update)
+        return off, _stats_of_kept(xyz, inst.indices[~off], ground, config, inst.stats,
+                                   off_surface=int(off.sum()))
 
-    with ThreadPoolExecutor(max_workers=max(1, min(worker_threads(), len(accepted)))) as pool:
-        done = list(pool.map(give_back, accepted))
+    done = _in_threads(give_back, accepted)
     for inst, (off, stats) in zip(accepted, done):
         if stats is not None:
             inst.indices = inst.indices[~off]
@@ -502,14 +504,23 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     return _take_out(xyz, idx, drop[part], ground, stats, config)
 
 
+def _stats_of_kept(xyz: np.ndarray, kept: np.ndarray, ground: Plane, config: FilterConfig,
+                   stats: InstanceStats, *, detached: int = 0, off_surface: int = 0) -> InstanceStats:
+    """The statistics of the points ``kept`` of an instance whose statistics were ``stats``:
+    refitted to them, with what the filter knew of it carried over (its view, the points it
+    took out before) and ``detached`` / ``off_surface`` more taken out now."""
+    st = instance_stats(xyz[kept], ground, config)
+    st.view, st.detached, st.off_surface = stats.view, stats.detached + detached, stats.off_surface + off_surface
+    return st
+
+
 def _take_out(xyz: np.ndarray, idx: np.ndarray, out: np.ndarray, ground: Plane, stats: InstanceStats,
               config: FilterConfig) -> tuple[np.ndarray, InstanceStats] | None:
     """(indices, stats) of an accepted instance without its points ``out`` (a mask over
     ``idx``), counted in ``detached``; None when the rest is no vehicle, or only an end view
     of what the filter took for a whole one: it then stays as it was."""
     kept = idx[~out]
-    st = instance_stats(xyz[kept], ground, config)
-    st.view, st.detached = stats.view, stats.detached + int(np.count_nonzero(out))
+    st = _stats_of_kept(xyz, kept, ground, config, stats, detached=int(np.count_nonzero(out)))
     if check(st, config) is not None or (st.view != "end" and is_end_view(st, config)):
         return None
     return kept, st
