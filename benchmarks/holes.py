@@ -2,6 +2,11 @@
 and see how much of the cut the completion puts back.
 
     .venv/bin/python -m benchmarks.holes [--data ../shared/data/waymo_car]
+    .venv/bin/python -m benchmarks.holes --split tune|report
+
+``--split``: the same cuts on the second generator's garage vehicles instead (every vehicle
+of 2 000 points or more of each family's first scene, 8 bays per row, scaled to unit length
+as the real partials are): ``tune`` to choose on, ``report`` to judge with the real scans.
 
 The real partials (Waymo, via GenPC; Y-up, largest side scaled to 1, the long axis along x
 or z) are the only benchmark with real car shapes and no generator behind it. From each
@@ -116,6 +121,39 @@ def run(folder: Path = DATA, backends=("none", "prior"), seed: int = 0, limit: i
     return {"scans": len(files), "rows": out}
 
 
+def run_garage(split: str, backends=("none", "prior"), seed: int = 0, configs: dict | None = None) -> dict:
+    """:func:`run`'s cuts and scores on the garage vehicles of a split of the second
+    generator (see the module's text)."""
+    from zvec_core.normalize import normalize
+    from zvec_core.synth._level import make_level
+    from zvec_core.synth.splits import split_scenes
+
+    rng = np.random.default_rng(seed)
+    out: dict = {}
+    n = 0
+    for scene in split_scenes(split, 1, bays=8):
+        g = make_level(scene.config)
+        for v in g.vehicles:
+            if v["n_points"] < 2000:
+                continue
+            pts, _ = normalize(g.cloud.xyz[g.label == v["id"]])
+            pts = pts / np.ptp(pts[:, 0])  # unit length, Y-up, as the real partials
+            n += 1
+            for kind in CUTS:
+                removed = cut(pts, kind, rng)
+                kept = pts[~removed]
+                if len(kept) < 50:
+                    continue
+                for backend in backends:
+                    done, gen = complete_y_up(kept, backend, (configs or {}).get(backend))
+                    row = out.setdefault((kind, backend), {})
+                    for tau in TAUS:
+                        r, p = score(pts, removed, done, gen, tau)
+                        row.setdefault(f"recall@{tau:.0%}", []).append(r)
+                        row.setdefault(f"precision@{tau:.0%}", []).append(p)
+    return {"scans": n, "rows": out}
+
+
 def table(result: dict) -> str:
     rows = []
     for (kind, backend), r in result["rows"].items():
@@ -132,9 +170,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--limit", type=int, default=None, help="first N scans only")
+    ap.add_argument("--split", choices=("tune", "report"), default=None,
+                    help="the same cuts on this split's garage vehicles instead of the real scans")
     args = ap.parse_args()
-    res = run(args.data, limit=args.limit)
-    print(f"{res['scans']} real car scans ({args.data}), mean over scans; τ in % of the length\n")
+    if args.split:
+        res = run_garage(args.split)
+        print(f"{res['scans']} garage vehicles of the {args.split} split, mean over vehicles; τ in % of the length\n")
+    else:
+        res = run(args.data, limit=args.limit)
+        print(f"{res['scans']} real car scans ({args.data}), mean over scans; τ in % of the length\n")
     print(table(res))
 
 
