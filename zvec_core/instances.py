@@ -184,6 +184,30 @@ _END_FACE_MIN_FILL = 0.5
 _FILL_CELL = 0.1
 
 
+# the least share of an end view's width (its footprint's length) its returns above h_min span
+# (5th–95th percentile): a vehicle's end has its roof edge or rear window across it. On tune's
+# scenes with five other seeds (two per family) the end views that were vehicles read
+# 0.52–0.85; the two accepted end views with no vehicle in them (a motorcycle against a wall,
+# the wall's 2 m edge behind its nose the only returns that high) 0.04
+_END_TOP_SPAN = 0.25
+
+
+def _end_without_a_top(p: np.ndarray, ground: Plane, rot: np.ndarray, stats: InstanceStats,
+                       config: FilterConfig) -> str | None:
+    """Why an end view ``p`` (stats ``stats``) is no vehicle's end — its returns above
+    ``h_min`` span less than ``_END_TOP_SPAN`` of its width — or None."""
+    if stats.view != "end":
+        return None
+    tall = ground.height(p) >= config.h_min
+    centre, axes = _frame(stats)
+    across = ((p[tall] @ rot - centre) @ axes[0]) if tall.any() else np.zeros(1)
+    span = float(np.ptp(np.percentile(across, [5, 95]))) / max(stats.length, 1e-9)
+    if span >= _END_TOP_SPAN:
+        return None
+    return (f"end view whose returns above h_min {config.h_min:g} m span {span:.2f} of its width "
+            f"(< {_END_TOP_SPAN:g}): no vehicle's roof edge across it, the top of something else")
+
+
 def _diagonal(stats: InstanceStats) -> float:
     return float(np.hypot(stats.length, stats.width))
 
@@ -278,7 +302,21 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         idx, score = lift
         xy = xyz[idx] @ rot
         fp = footprint(xy)  # (the split's and, when it stays whole, the instance's)
-        return [(part, score, instance_stats(xyz[part], ground, config, fp if part is idx else None))
+        whole = None
+        if config.detach_voxel > 0 and _may_split(fp, config):
+            # a motorcycle or a trolley the BEV joined to a vehicle tilts the mask's rectangle,
+            # and the split then cuts the vehicle across (a van seen as an L, a motorcycle 1 m
+            # off its side: two pieces, one of them half motorcycle): such lower things go
+            # first, when what is left passes the filter
+            # (never a part as tall as a vehicle: the end of a car beside a van's is a vehicle)
+            trimmed = _detach_lower_things(xyz, idx, ground, rot, instance_stats(xyz[idx], ground, config, fp),
+                                           config, below=config.h_min)
+            if trimmed is not None:
+                idx, whole = trimmed
+                xy = xyz[idx] @ rot
+                fp = footprint(xy)
+        return [(part, score, (whole if whole is not None else instance_stats(xyz[part], ground, config, fp))
+                 if part is idx else instance_stats(xyz[part], ground, config))
                 for part in _split_wide(xy, idx, config, fp=fp)]
 
     split = [t for each in _in_threads(parts, lifted) for t in each]  # each mask on its own
@@ -293,8 +331,8 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         idx, score, stats = split[k]
         if is_end_view(stats, config) or _alone_end_view(xyz, rot, split, k, config):
             stats.view = "end"
-        reason = check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config, stats.yaw_deg,
-                                                              stats.height)
+        reason = (check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config, stats.yaw_deg, stats.height)
+                  or _end_without_a_top(xyz[idx], ground, rot, stats, config))
         if reason is None and config.detach_voxel > 0:
             trimmed = _detach_lower_things(xyz, idx, ground, rot, stats, config)
             if trimmed is not None:
@@ -325,10 +363,10 @@ def _give_back_off_surface(xyz: np.ndarray, instances: list[Instance], ground: P
                            config: FilterConfig) -> None:
     """Take (in place) each accepted instance's returns off its surface
     (:func:`_off_surface_returns`) out of it, counted in ``stats.off_surface``: they go back
-    to the background, and the instance's statistics and confidence are those of the points
-    it keeps (a handful of ghosts beyond an end made one vehicle of the 10 M-point benchmark
-    garage read 0.37 m longer than what was left of it). The instances are tested in threads
-    (:func:`_in_threads`)."""
+    to the background, and the instance's statistics, view and confidence are those of the
+    points it keeps (a handful of ghosts beyond an end made one vehicle of the 10 M-point
+    benchmark garage read 0.37 m longer than what was left of it) when those still pass the
+    filter. The instances are tested in threads (:func:`_in_threads`)."""
     accepted = [inst for inst in instances if inst.accepted]
     if not accepted:
         return
@@ -342,7 +380,15 @@ def _give_back_off_surface(xyz: np.ndarray, instances: list[Instance], ground: P
 
     done = _in_threads(give_back, accepted)
     for inst, (off, stats) in zip(accepted, done):
-        if stats is not None:
+        if stats is None:
+            continue
+        # judged again as the filter judged it, on what it keeps: ghosts behind the glass of a
+        # vehicle's end can make its footprint 1.3 m deep and more, a full view's (then it is
+        # an end view); one that is no vehicle without them stays as it was (as a vehicle
+        # does whose lower things it would take, :func:`_take_out`)
+        if is_end_view(stats, config):
+            stats.view = "end"
+        if check(stats, config) is None:
             inst.indices = inst.indices[~off]
             inst.stats = stats
             inst.confidence = vehicle_confidence(stats, config)
@@ -452,7 +498,8 @@ _DETACH_SLIVER = 0.4
 
 
 def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray,
-                         stats: InstanceStats, config: FilterConfig) -> tuple[np.ndarray, InstanceStats] | None:
+                         stats: InstanceStats, config: FilterConfig,
+                         below: float = np.inf) -> tuple[np.ndarray, InstanceStats] | None:
     """(indices, stats) of an accepted instance without the lower things standing beside its
     vehicle, or None to keep it as it is. A pallet, a trolley, a motorcycle or a low wall a
     closing or a hull fill joined to a car in the BEV is, in 3D, a separate part (voxels of
@@ -464,7 +511,8 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     Such parts are taken out (they go back to the background) when the rest still passes
     the filter; a piece that is only vehicle-shaped with them stays whole, and so does one
     that would be only an end view without them (a piece the filter took for a whole
-    vehicle is not made an end view)."""
+    vehicle is not made an end view). ``below``: only parts whose top is lower than this go
+    (slivers included)."""
     p = xyz[idx]
     q = np.c_[p @ rot, ground.height(p)]
     v = np.floor((q - q.min(0)) / config.detach_voxel).astype(np.int64)
@@ -495,10 +543,12 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
         rows = order[bounds[c]:bounds[c + 1]]
         in_line = (local[rows, 1].max() <= ms.width / 2 + _DETACH_MARGIN
                    and local[rows, 0].min() <= ms.length / 2 + _DETACH_IN_LINE_GAP)
-        lower = np.percentile(q[rows, 2], 99) <= ms.height - _DETACH_LOWER
         sliver = (np.mean(local[rows, 1] > ms.width / 2 + _DETACH_MARGIN) >= _DETACH_OUTSIDE
                   and np.ptp(signed[rows, 1]) <= _DETACH_SLIVER)
-        drop[c] = (np.mean(outside[rows]) >= _DETACH_OUTSIDE and not in_line and (lower or sliver))
+        top = np.percentile(q[rows, 2], 99)
+        lower = top <= ms.height - _DETACH_LOWER
+        drop[c] = (np.mean(outside[rows]) >= _DETACH_OUTSIDE and not in_line and (lower or sliver)
+                   and top < below)
     if not drop.any():
         return None
     return _take_out(xyz, idx, drop[part], ground, stats, config)
@@ -728,6 +778,15 @@ def _gap_beside(u: np.ndarray, config: FilterConfig) -> tuple[float, np.ndarray]
     return best
 
 
+def _may_split(fp: tuple, config: FilterConfig) -> bool:
+    """Whether :func:`_split_wide` looks for a gap in a footprint ``(length, width, ...)``:
+    wider or longer than one vehicle, or the ends of two vehicles side by side seen from the
+    aisle (long vans nose out of their bays): two widths long and shallow."""
+    length, width = fp[0], fp[1]
+    return (width > config.w_max or length > config.l_max
+            or (length >= 2 * config.w_min + 0.15 and width < config.end_pair_max_depth))
+
+
 def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: int = 2,
                 fp: tuple | None = None) -> list[np.ndarray]:
     """``idx`` as it is, or in pieces if its footprint is wider than ``w_max`` or longer than
@@ -743,10 +802,7 @@ def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: in
         return [idx]
     length, width, _, angle = fp if fp is not None else footprint(xy)
     too_big = width > config.w_max or length > config.l_max
-    # or the ends of two vehicles side by side seen from the aisle (long vans nose out of
-    # their bays): two widths long, shallow — parted only at an empty gap
-    pair_of_ends = length >= 2 * config.w_min + 0.15 and width < config.end_pair_max_depth
-    if not (too_big or pair_of_ends):
+    if not _may_split((length, width), config):
         return [idx]
     max_ratio = 0.15 if too_big else config.end_pair_gap
     a = np.radians(angle)

@@ -803,3 +803,82 @@ def test_the_two_halves_of_a_car_cut_down_its_length_are_one_instance(rng):
     xyz, bev, masks, start = _one_mask_each(cars + halves[:1])
     piece = next(i for i in lift_and_filter(xyz, bev, masks, FLAT, FilterConfig()) if np.all(i.indices >= start[-2]))
     assert piece.accepted and piece.stats.view == "end"
+
+
+@pytest.mark.parametrize("seed", [0, 4])
+def test_a_motorcycle_beside_a_van_seen_as_an_l_leaves_the_van_whole(seed):
+    """One lifted mask: a 5.3 m × 2.0 m van seen as an L (its end face and one long side, the
+    roof barely seen) and, 0.5 m off its side, a motorcycle at 40°. The pair's rectangle is
+    3.5–3.9 m wide: the mask was refused whole, or cut along the van into a side, an L and the
+    motorcycle (a development set: a van seen so, half of it with the motorcycle in one
+    accepted instance). The motorcycle — lower than any vehicle, apart in 3D — now goes before
+    the split is tried, and the van is one instance (fails without it)."""
+    rng = np.random.default_rng(seed)
+    end = _box(rng, 6000, (0.0, 0.0, 0.3), (2.0, 0.1, 2.0))
+    side = _box(rng, 12000, (1.9, 0.0, 0.3), (2.0, 5.3, 2.0))
+    roof = np.c_[rng.uniform(0, 2, 200), rng.uniform(0, 5.3, 200), np.full(200, 2.0)]
+    van = np.concatenate([end, side, roof])
+    moto = _box(rng, 1500, (-0.4, -1.05, 0.2), (0.4, 1.05, 1.1))
+    a = np.radians(40)
+    moto[:, :2] = moto[:, :2] @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]]) + [3.4, 3.3]
+    xyz = np.concatenate([van, moto])
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+    inst = lift_and_filter(xyz, bev, [InstanceMask(bev.count > 0, 1.0, "test")], FLAT, FilterConfig(ghost_voxel=0))
+    accepted = [i for i in inst if i.accepted]
+    assert len(accepted) == 1
+    (v,) = accepted
+    assert len(v.indices) == len(van) and v.indices.max() < len(van)
+    assert v.stats.detached == len(moto)
+    assert v.stats.length == pytest.approx(5.3, abs=0.05) and v.stats.width == pytest.approx(2.0, abs=0.05)
+
+
+@pytest.mark.parametrize("case", ["motorcycle at a wall", "a car's end"])
+def test_an_end_view_whose_only_high_returns_are_a_walls_edge_is_no_vehicle(rng, case):
+    """One lifted mask: a motorcycle (1.6 m × 0.5 m, 1.1 m tall) nose to a wall, with the strip
+    of wall behind its nose (up to 2 m): a vehicle's end to Eq. 2 and the end-view rule (1.7 m
+    across, 0.6 m deep, 1.9 m tall) — it was accepted, all background (a development set:
+    two such, 3 300 and 2 800 motorcycle points, 500 of wall). What is above h_min is 5 cm of
+    its width, no roof edge across it: refused with that reason (fails without it). A car's
+    end seen alone (1.8 m across, 0.6 m deep, its top across it) stays a vehicle."""
+    if case == "a car's end":
+        xyz = _box(rng, 3600, (0.0, 0.0, 0.3), (1.8, 0.6, 1.45))
+    else:
+        moto = _box(rng, 3000, (0.05, 0.0, 0.2), (1.65, 0.5, 1.1))
+        wall = np.c_[rng.uniform(-0.05, 0.0, 600), rng.uniform(-0.05, 0.55, 600), rng.uniform(0.05, 2.0, 600)]
+        xyz = np.concatenate([moto, wall])
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+    (inst,) = lift_and_filter(xyz, bev, [InstanceMask(bev.count > 0, 1.0, "test")], FLAT, FilterConfig(ghost_voxel=0))
+    assert inst.stats.view == "end"
+    if case == "a car's end":
+        assert inst.accepted, inst.reason
+    else:
+        assert not inst.accepted
+        assert inst.reason.startswith("end view whose returns above h_min 1.25 m span 0.03 of its width")
+
+
+@pytest.mark.parametrize("end_view_min_depth", [0.5, 1.25])
+def test_after_its_ghosts_go_an_instance_is_judged_on_what_it_keeps(end_view_min_depth):
+    """A car's end 1.8 m across and 1.2 m deep (an end view), with 100 ghost returns
+    10–20 cm behind its back face: with them its footprint is 1.34 m deep, a full view. Once
+    the off-surface pass has taken half of them out, the instance is judged on what it keeps:
+    an end view 1.2 m deep (it stayed a full view 1.2 m wide: on the report split 8 accepted
+    instances under 1.3 m wide); where 1.2 m is too shallow for an end view (the setting at
+    1.25 m) it is no vehicle without them, and stays as it was (fail without it)."""
+    rng = np.random.default_rng(0)
+    end = _box(rng, 30000, (0.0, 0.0, 0.3), (1.8, 1.2, 1.5))
+    ghosts = np.c_[rng.uniform(0.1, 1.7, 100), rng.uniform(1.3, 1.4, 100), rng.uniform(0.9, 1.4, 100)]
+    xyz = np.concatenate([end, ghosts])
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+    mask = [InstanceMask(bev.count > 0, 1.0, "test")]
+    cfg = FilterConfig(end_view_min_depth=end_view_min_depth)
+    (before,) = lift_and_filter(xyz, bev, mask, FLAT, cfg.model_copy(update={"ghost_voxel": 0}))
+    (after,) = lift_and_filter(xyz, bev, mask, FLAT, cfg)
+    assert before.accepted and before.stats.view == "full" and before.stats.width > 1.3
+    assert after.accepted
+    if end_view_min_depth < 1.2:
+        assert after.stats.view == "end" and after.stats.off_surface > 40
+        assert after.stats.width == pytest.approx(1.2, abs=0.03) and after.stats.length == pytest.approx(1.8, abs=0.03)
+        assert after.confidence == vehicle_confidence(after.stats, cfg)
+    else:
+        assert after.stats == before.stats and after.stats.off_surface == 0
+        np.testing.assert_array_equal(after.indices, before.indices)
