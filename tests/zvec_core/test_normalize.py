@@ -105,15 +105,22 @@ def test_recompose_keeps_measured_points_and_places_completed_in_the_box(small_g
     assert set(np.unique(scene.attributes["instance_id"])) == {-1} | {r.id for r in restored}
 
 
-def test_heading_refined_on_garage_partials_of_the_second_generator():
+@pytest.fixture(scope="module")
+def tune_level():
+    """The tune split's first scene with 6 bays per row (built once: ~4 s)."""
+    from zvec_core.synth._level import make_level
+    from zvec_core.synth.splits import split_scenes
+
+    return make_level(split_scenes("tune", 1, bays=6)[0].config)
+
+
+def test_heading_refined_on_garage_partials_of_the_second_generator(tune_level):
     """Partials as the garage scanner sees them (ends and sides, mirrors, ghosts, wheel stops):
     the projection-peak search beats the minimum-area rectangle it starts from, which a few
     hull points set (the mirror image and the body double a heading error across the ends)."""
     from zvec_core.normalize import _heading_pca, _refine_with_rectangle
-    from zvec_core.synth._level import make_level
-    from zvec_core.synth.splits import split_scenes
 
-    g = make_level(split_scenes("tune", 1, bays=6)[0].config)
+    g = tune_level
     errors, rectangle = [], []
     for v in g.vehicles:
         if v["n_points"] < 300:
@@ -131,7 +138,7 @@ def test_heading_refined_on_garage_partials_of_the_second_generator():
     assert np.median(errors) < 0.5 * np.median(rectangle), (np.median(errors), np.median(rectangle))
 
 
-def test_half_a_garage_vehicle_keeps_its_heading_in_metres_and_at_unit_length():
+def test_half_a_garage_vehicle_keeps_its_heading_in_metres_and_at_unit_length(tune_level):
     """Garage vehicles with one side cut away at their centre line (as ``benchmarks.holes``
     cuts; a neighbour or the scanner's shadow hides it): half a vehicle's principal axes and
     rectangle can be 10° off, and the peak search, within ±15° of them, still finds the long
@@ -139,10 +146,8 @@ def test_half_a_garage_vehicle_keeps_its_heading_in_metres_and_at_unit_length():
     unit length (as the Waymo partials come) gets the same heading: the bins are a share of
     its extent."""
     from benchmarks.holes import cut
-    from zvec_core.synth._level import make_level
-    from zvec_core.synth.splits import split_scenes
 
-    g = make_level(split_scenes("tune", 1, bays=6)[0].config)
+    g = tune_level
     rng = np.random.default_rng(0)
     errors = []
     for v in g.vehicles:

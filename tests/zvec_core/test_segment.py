@@ -63,17 +63,24 @@ def test_pseudo_colour_matches_the_paper():
     assert rgb[0, 3].tolist() == [0, 0, 0]  # empty
 
 
-def test_the_filter_gives_the_same_instances_on_one_thread_and_on_two(segmented, monkeypatch):
+@pytest.fixture(scope="module")
+def filtered(segmented):
+    """The masks of the small garage and the filter's instances, worked on in two threads."""
+    g, cleaned, rec, bev = segmented
+    masks = get_segmenter(SegmentConfig()).segment(bev)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("ZVEC_WORKERS", "2")
+        return masks, lift_and_filter(cleaned.xyz, bev, masks, rec.ground)
+
+
+def test_the_filter_gives_the_same_instances_on_one_thread_and_on_two(segmented, filtered, monkeypatch):
     """The filter works on the masks and the accepted instances in ``worker_threads()``
     threads; each piece's work is its own, so one thread and two give the same instances,
     reasons, statistics and confidences."""
     g, cleaned, rec, bev = segmented
-    masks = get_segmenter(SegmentConfig()).segment(bev)
-    runs = []
-    for workers in ("1", "2"):
-        monkeypatch.setenv("ZVEC_WORKERS", workers)
-        runs.append(lift_and_filter(cleaned.xyz, bev, masks, rec.ground))
-    one, two = runs
+    masks, two = filtered
+    monkeypatch.setenv("ZVEC_WORKERS", "1")
+    one = lift_and_filter(cleaned.xyz, bev, masks, rec.ground)
     assert len(one) == len(two) and sum(i.accepted for i in one) >= 8
     for a, b in zip(one, two):
         np.testing.assert_array_equal(a.indices, b.indices)
@@ -81,14 +88,14 @@ def test_the_filter_gives_the_same_instances_on_one_thread_and_on_two(segmented,
     assert any(i.stats.off_surface for i in one if i.accepted)  # (the ghost pass ran)
 
 
-def test_an_instance_reads_the_statistics_of_the_points_it_keeps(segmented):
+def test_an_instance_reads_the_statistics_of_the_points_it_keeps(segmented, filtered):
     """The ghost pass gives an accepted instance's returns off its surface back to the
     background; its length, width, height and confidence are then those of what it keeps."""
     from zvec_core.config import FilterConfig
     from zvec_core.instances import instance_stats, vehicle_confidence
 
     g, cleaned, rec, bev = segmented
-    found = lift_and_filter(cleaned.xyz, bev, get_segmenter(SegmentConfig()).segment(bev), rec.ground)
+    _, found = filtered
     ghosted = [i for i in found if i.accepted and i.stats.off_surface]
     assert len(ghosted) >= 5
     for i in ghosted:
