@@ -107,18 +107,26 @@ def run(folder: Path = DATA, backends=("none", "prior"), seed: int = 0, limit: i
     out: dict = {}
     for f in files:
         pts = read_cloud(f).world
-        length = float(np.ptp(pts[:, axes(pts)[0]]))
-        for kind in CUTS:
-            removed = cut(pts, kind, rng)
-            kept = pts[~removed]
-            for backend in backends:
-                done, gen = complete_y_up(kept, backend, (configs or {}).get(backend))
-                row = out.setdefault((kind, backend), {})
-                for tau in TAUS:
-                    r, p = score(pts, removed, done, gen, tau * length)
-                    row.setdefault(f"recall@{tau:.0%}", []).append(r)
-                    row.setdefault(f"precision@{tau:.0%}", []).append(p)
+        _cut_and_score(pts, float(np.ptp(pts[:, axes(pts)[0]])), backends, rng, configs, out)
     return {"scans": len(files), "rows": out}
+
+
+def _cut_and_score(pts: np.ndarray, length: float, backends, rng, configs: dict | None, out: dict,
+                   min_kept: int = 0) -> None:
+    """Each cut of one partial ``pts`` (of ``length``), completed by each backend and scored
+    into ``out`` (:func:`run`'s rows); a cut leaving fewer than ``min_kept`` points is skipped."""
+    for kind in CUTS:
+        removed = cut(pts, kind, rng)
+        kept = pts[~removed]
+        if len(kept) < min_kept:
+            continue
+        for backend in backends:
+            done, gen = complete_y_up(kept, backend, (configs or {}).get(backend))
+            row = out.setdefault((kind, backend), {})
+            for tau in TAUS:
+                r, p = score(pts, removed, done, gen, tau * length)
+                row.setdefault(f"recall@{tau:.0%}", []).append(r)
+                row.setdefault(f"precision@{tau:.0%}", []).append(p)
 
 
 def run_garage(split: str, backends=("none", "prior"), seed: int = 0, configs: dict | None = None) -> dict:
@@ -139,18 +147,7 @@ def run_garage(split: str, backends=("none", "prior"), seed: int = 0, configs: d
             pts, _ = normalize(g.cloud.xyz[g.label == v["id"]])
             pts = pts / np.ptp(pts[:, 0])  # unit length, Y-up, as the real partials
             n += 1
-            for kind in CUTS:
-                removed = cut(pts, kind, rng)
-                kept = pts[~removed]
-                if len(kept) < 50:
-                    continue
-                for backend in backends:
-                    done, gen = complete_y_up(kept, backend, (configs or {}).get(backend))
-                    row = out.setdefault((kind, backend), {})
-                    for tau in TAUS:
-                        r, p = score(pts, removed, done, gen, tau)
-                        row.setdefault(f"recall@{tau:.0%}", []).append(r)
-                        row.setdefault(f"precision@{tau:.0%}", []).append(p)
+            _cut_and_score(pts, 1.0, backends, rng, configs, out, min_kept=50)
     return {"scans": n, "rows": out}
 
 

@@ -302,21 +302,19 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         idx, score = lift
         xy = xyz[idx] @ rot
         fp = footprint(xy)  # (the split's and, when it stays whole, the instance's)
-        whole = None
+        whole = instance_stats(xyz[idx], ground, config, fp)  # (its stats when it stays whole)
         if config.detach_voxel > 0 and _may_split(fp, config):
             # a motorcycle or a trolley the BEV joined to a vehicle tilts the mask's rectangle,
             # and the split then cuts the vehicle across (a van seen as an L, a motorcycle 1 m
             # off its side: two pieces, one of them half motorcycle): such lower things go
             # first, when what is left passes the filter
             # (never a part as tall as a vehicle: the end of a car beside a van's is a vehicle)
-            trimmed = _detach_lower_things(xyz, idx, ground, rot, instance_stats(xyz[idx], ground, config, fp),
-                                           config, below=config.h_min)
+            trimmed = _detach_lower_things(xyz, idx, ground, rot, whole, config, below=config.h_min)
             if trimmed is not None:
                 idx, whole = trimmed
                 xy = xyz[idx] @ rot
                 fp = footprint(xy)
-        return [(part, score, (whole if whole is not None else instance_stats(xyz[part], ground, config, fp))
-                 if part is idx else instance_stats(xyz[part], ground, config))
+        return [(part, score, whole if part is idx else instance_stats(xyz[part], ground, config))
                 for part in _split_wide(xy, idx, config, fp=fp)]
 
     split = [t for each in _in_threads(parts, lifted) for t in each]  # each mask on its own
@@ -801,7 +799,7 @@ def _split_wide(xy: np.ndarray, idx: np.ndarray, config: FilterConfig, depth: in
     if depth == 0 or len(xy) < 2 * config.n_min:
         return [idx]
     length, width, _, angle = fp if fp is not None else footprint(xy)
-    too_big = width > config.w_max or length > config.l_max
+    too_big = width > config.w_max or length > config.l_max  # (else a pair of ends: _may_split)
     if not _may_split((length, width), config):
         return [idx]
     max_ratio = 0.15 if too_big else config.end_pair_gap
