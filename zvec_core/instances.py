@@ -122,8 +122,7 @@ def footprint(xy: np.ndarray) -> tuple[float, float, tuple[float, float], float]
         a = np.radians(angles)[:, None]
         c, s = np.cos(a), np.sin(a)
         uv = np.concatenate([q[None, :, 0] * c + q[None, :, 1] * s, -q[None, :, 0] * s + q[None, :, 1] * c])
-        part = np.partition(uv, (lo_k, hi_k), axis=1)
-        ext = part[:, hi_k] - part[:, lo_k]
+        ext = _kth_largest(uv, len(q) - 1 - hi_k) + _kth_largest(-uv, lo_k)
         return np.stack([ext[: len(angles)], ext[len(angles):]], 1)
 
     coarse = angle + np.arange(0.0, 90.0, 3.0)
@@ -143,6 +142,20 @@ def footprint(xy: np.ndarray) -> tuple[float, float, tuple[float, float], float]
     if w < h:
         w, h, angle = h, w, angle + 90.0
     return float(w), float(h), (float(c[0]), float(c[1])), float(angle % 180.0)
+
+
+def _kth_largest(a: np.ndarray, k: int) -> np.ndarray:
+    """Each row's (k+1)-th largest value (``np.partition(a, n - 1 - k, axis=1)[:, n - 1 - k]``):
+    for the few extremes :func:`footprint` trims (k ≤ 2), k + 1 maxima with the one found
+    masked out each time — a tenth of a partition's time on (60, 1000) here; ties count
+    each copy, as the partition does."""
+    if k > 2:
+        return np.partition(a, a.shape[1] - 1 - k, axis=1)[:, a.shape[1] - 1 - k]
+    a = a.copy() if k else a
+    rows = np.arange(len(a))
+    for _ in range(k):
+        a[rows, np.argmax(a, axis=1)] = -np.inf
+    return a.max(axis=1)
 
 
 def instance_stats(xyz: np.ndarray, ground: Plane, config: FilterConfig,
@@ -297,6 +310,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     # one instance too wide or too long for a vehicle is tried as two, at the emptiest gap
     # (two neighbours joined through their mirrors, nose to nose across a wheel stop)
     rot = leveling_rotation(ground.normal)[:2].T
+    one_part: dict = {}  # (the masks whose 3D parts hold nothing to detach: _detach_lower_things)
 
     def parts(lift):
         idx, score = lift
@@ -309,7 +323,8 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
             # off its side: two pieces, one of them half motorcycle): such lower things go
             # first, when what is left passes the filter
             # (never a part as tall as a vehicle: the end of a car beside a van's is a vehicle)
-            trimmed = _detach_lower_things(xyz, idx, ground, rot, whole, config, below=config.h_min)
+            trimmed = _detach_lower_things(xyz, idx, ground, rot, whole, config, below=config.h_min,
+                                           one_part=one_part)
             if trimmed is not None:
                 idx, whole = trimmed
                 xy = xyz[idx] @ rot
@@ -332,7 +347,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         reason = (check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config, stats.yaw_deg, stats.height)
                   or _end_without_a_top(xyz[idx], ground, rot, stats, config))
         if reason is None and config.detach_voxel > 0:
-            trimmed = _detach_lower_things(xyz, idx, ground, rot, stats, config)
+            trimmed = _detach_lower_things(xyz, idx, ground, rot, stats, config, one_part=one_part)
             if trimmed is not None:
                 idx, stats = trimmed
             trimmed = _trim_side_sliver(xyz, idx, ground, rot, stats, config)
@@ -497,7 +512,8 @@ _DETACH_SLIVER = 0.4
 
 def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray,
                          stats: InstanceStats, config: FilterConfig,
-                         below: float = np.inf) -> tuple[np.ndarray, InstanceStats] | None:
+                         below: float = np.inf, one_part: dict | None = None,
+                         ) -> tuple[np.ndarray, InstanceStats] | None:
     """(indices, stats) of an accepted instance without the lower things standing beside its
     vehicle, or None to keep it as it is. A pallet, a trolley, a motorcycle or a low wall a
     closing or a hull fill joined to a car in the BEV is, in 3D, a separate part (voxels of
@@ -510,22 +526,26 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     the filter; a piece that is only vehicle-shaped with them stays whole, and so does one
     that would be only an end view without them (a piece the filter took for a whole
     vehicle is not made an end view). ``below``: only parts whose top is lower than this go
-    (slivers included)."""
+    (slivers included). ``one_part``: the index arrays found to hold no part that could go
+    (``id`` → array; read and filled here: a mask that stays whole is asked before the split
+    and again after the joins, and the parts do not depend on what is asked)."""
+    if one_part is not None and one_part.get(id(idx)) is idx:
+        return None
     p = xyz[idx]
     q = np.c_[p @ rot, ground.height(p)]
     v = np.floor((q - q.min(0)) / config.detach_voxel).astype(np.int64)
     grid = np.zeros(v.max(0) + 1, bool)
     grid[tuple(v.T)] = True
     labels, n = ndi.label(grid, structure=np.ones((3, 3, 3)))
-    if n < 2:
-        return None
     part = labels[tuple(v.T)]
     counts = np.bincount(part, minlength=n + 1)
     main = int(np.argmax(counts[1:])) + 1
     candidates = np.flatnonzero((counts <= _DETACH_MAX_SHARE * len(p)) & (counts >= _DETACH_MIN_POINTS))
     candidates = candidates[(candidates != main) & (candidates > 0)]
-    if not len(candidates):
-        return None  # (most vehicles: one part and a few strays)
+    if n < 2 or not len(candidates):  # (most vehicles: one part and a few strays)
+        if one_part is not None:
+            one_part[id(idx)] = idx
+        return None
     ms = instance_stats(p[part == main], ground, config)
     ms.view = stats.view
     if check(ms, config) is not None:
@@ -1031,6 +1051,10 @@ def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceSta
             return None
         (_, _, (lo_a, hi_a)), (xb, _, (lo_b, hi_b)) = piece(a), piece(b)
         if np.any(np.maximum(lo_a - hi_b, lo_b - hi_a) > config.join_max_gap):
+            return None
+        # (only b's points in a's box grown by the gap can be within it of a's)
+        xb = xb[np.all((xb >= lo_a - config.join_max_gap) & (xb <= hi_a + config.join_max_gap), axis=1)]
+        if not len(xb):
             return None
         d, _ = trees[a].query(xb, k=1, distance_upper_bound=config.join_max_gap)
         return float(d.min()) if np.isfinite(d.min()) else None

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from zvec_core.config import FilterConfig
-from zvec_core.instances import (InstanceStats, _ramp, _row_of_small_things, check, footprint,
-                                 instance_stats, vehicle_confidence)
+from zvec_core.instances import (InstanceStats, _kth_largest, _ramp, _row_of_small_things, check,
+                                 footprint, instance_stats, vehicle_confidence)
 from zvec_core.preprocess import Plane
 
 CFG = FilterConfig()
@@ -144,6 +144,19 @@ def test_footprint_trims_stray_points_of_large_instances():
     assert footprint(np.r_[xy[3:300], xy[:1]])[0] > 8  # ...so a ghost counts
     assert footprint(np.zeros((0, 2))) == (0.0, 0.0, (0.0, 0.0), 0.0)
     assert footprint(np.array([[1.0, 2.0], [3.0, 4.0]])) == (0.0, 0.0, (2.0, 3.0), 0.0)
+
+
+@pytest.mark.parametrize("n", [1, 3, 500, 1000])
+def test_the_trimmed_extremes_are_the_partitions_order_statistics(n):
+    # (the footprint's angle search reads them for 60 angles at once; ties on a grid)
+    rng = np.random.default_rng(n)
+    a = np.round(rng.normal(size=(60, n)), 1 if n > 3 else 3)
+    for k in range(min(n, 5)):
+        assert np.array_equal(_kth_largest(a, k), np.partition(a, n - 1 - k, axis=1)[:, n - 1 - k])
+        assert np.array_equal(-_kth_largest(-a, k), np.partition(a, k, axis=1)[:, k])
+    before = a.copy()
+    _kth_largest(a, 2)
+    assert np.array_equal(a, before)  # (the caller's array is left as it was)
 
 
 def test_statistics_of_a_known_box_on_a_tilted_floor():
