@@ -39,11 +39,30 @@ def leveling_rotation(normal) -> np.ndarray:
     return np.eye(3) + s * k + (1 - c) * (k @ k)
 
 
+class _PseudoColour:
+    """:attr:`BEVImage.rgb`: the paper's pseudo-colour image (:func:`pseudo_colour`), made
+    from the heights on first use unless one was given — the SAM 3 backend and the figures
+    read it, the classical segmenter never does (0.05–0.1 s per 10 M points here)."""
+
+    def __set_name__(self, owner, name):
+        self.slot = "_" + name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return None  # (the dataclass field's default: made when read)
+        rgb = obj.__dict__.get(self.slot)
+        if rgb is None:
+            rgb = obj.__dict__[self.slot] = pseudo_colour(obj.height, obj.band)
+        return rgb
+
+    def __set__(self, obj, value):
+        obj.__dict__[self.slot] = value
+
+
 @dataclass
 class BEVImage:
     """A rasterised cloud: pseudo-colour, per-pixel channels and the inverse map."""
 
-    rgb: np.ndarray  # (H, W, 3) uint8 pseudo-colour; empty pixels black
     height: np.ndarray  # (H, W) float32 highest point above ground; NaN where empty
     mean_height: np.ndarray  # (H, W) float32 mean height; NaN where empty
     count: np.ndarray  # (H, W) int32 points per pixel
@@ -57,6 +76,8 @@ class BEVImage:
     # (H, W) int32 points per pixel at BODY_BAND heights: a car's lower body, below its
     # mirrors and windows (mirror and glass ghosts bridge the gap between neighbours)
     body_count: np.ndarray | None = None
+    # (H, W, 3) uint8 pseudo-colour, empty pixels black: made from ``height`` when first read
+    rgb: np.ndarray | None = _PseudoColour()
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -158,7 +179,7 @@ def rasterize(xyz: np.ndarray, ground: Plane, *, resolution: float = 0.05,
     shape = (int(height_px), int(width))
     hmax, hmean = hmax.reshape(shape), hmean.reshape(shape)
     return BEVImage(
-        rgb=pseudo_colour(hmax, band), height=hmax, mean_height=hmean,
+        height=hmax, mean_height=hmean,
         count=count.reshape(shape).astype(np.int32), resolution=float(resolution),
         origin_xy=lo, rotation=rot, band=tuple(band), pixel_of=pixel, indptr=indptr,
         indices=order.astype(np.int64), body_count=body.reshape(shape),
