@@ -310,7 +310,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     # one instance too wide or too long for a vehicle is tried as two, at the emptiest gap
     # (two neighbours joined through their mirrors, nose to nose across a wheel stop)
     rot = leveling_rotation(ground.normal)[:2].T
-    one_part: dict = {}  # (the masks whose 3D parts hold nothing to detach: _detach_lower_things)
+    parts3d: dict = {}  # (each piece's 3D parts, labelled once: _parts_3d)
 
     def parts(lift):
         idx, score = lift
@@ -324,7 +324,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
             # first, when what is left passes the filter
             # (never a part as tall as a vehicle: the end of a car beside a van's is a vehicle)
             trimmed = _detach_lower_things(xyz, idx, ground, rot, whole, config, below=config.h_min,
-                                           one_part=one_part)
+                                           cache=parts3d)
             if trimmed is not None:
                 idx, whole = trimmed
                 xy = xyz[idx] @ rot
@@ -347,7 +347,9 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         reason = (check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config, stats.yaw_deg, stats.height)
                   or _end_without_a_top(xyz[idx], ground, rot, stats, config))
         if reason is None and config.detach_voxel > 0:
-            trimmed = _detach_lower_things(xyz, idx, ground, rot, stats, config, one_part=one_part)
+            reason = _sliver_beside_lower_things(xyz, idx, ground, rot, config, parts3d)
+        if reason is None and config.detach_voxel > 0:
+            trimmed = _detach_lower_things(xyz, idx, ground, rot, stats, config, cache=parts3d)
             if trimmed is not None:
                 idx, stats = trimmed
             trimmed = _trim_side_sliver(xyz, idx, ground, rot, stats, config)
@@ -512,7 +514,7 @@ _DETACH_SLIVER = 0.4
 
 def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray,
                          stats: InstanceStats, config: FilterConfig,
-                         below: float = np.inf, one_part: dict | None = None,
+                         below: float = np.inf, cache: dict | None = None,
                          ) -> tuple[np.ndarray, InstanceStats] | None:
     """(indices, stats) of an accepted instance without the lower things standing beside its
     vehicle, or None to keep it as it is. A pallet, a trolley, a motorcycle or a low wall a
@@ -526,26 +528,18 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     the filter; a piece that is only vehicle-shaped with them stays whole, and so does one
     that would be only an end view without them (a piece the filter took for a whole
     vehicle is not made an end view). ``below``: only parts whose top is lower than this go
-    (slivers included). ``one_part``: the index arrays found to hold no part that could go
-    (``id`` → array; read and filled here: a mask that stays whole is asked before the split
-    and again after the joins, and the parts do not depend on what is asked)."""
-    if one_part is not None and one_part.get(id(idx)) is idx:
+    (slivers included). ``cache``: :func:`_parts_3d`'s."""
+    part, n = _parts_3d(xyz, idx, ground, rot, config, cache)
+    if n < 2:
         return None
-    p = xyz[idx]
-    q = np.c_[p @ rot, ground.height(p)]
-    v = np.floor((q - q.min(0)) / config.detach_voxel).astype(np.int64)
-    grid = np.zeros(v.max(0) + 1, bool)
-    grid[tuple(v.T)] = True
-    labels, n = ndi.label(grid, structure=np.ones((3, 3, 3)))
-    part = labels[tuple(v.T)]
     counts = np.bincount(part, minlength=n + 1)
     main = int(np.argmax(counts[1:])) + 1
-    candidates = np.flatnonzero((counts <= _DETACH_MAX_SHARE * len(p)) & (counts >= _DETACH_MIN_POINTS))
+    candidates = np.flatnonzero((counts <= _DETACH_MAX_SHARE * len(idx)) & (counts >= _DETACH_MIN_POINTS))
     candidates = candidates[(candidates != main) & (candidates > 0)]
-    if n < 2 or not len(candidates):  # (most vehicles: one part and a few strays)
-        if one_part is not None:
-            one_part[id(idx)] = idx
-        return None
+    if not len(candidates):
+        return None  # (most vehicles: one part and a few strays)
+    p = xyz[idx]
+    q = np.c_[p @ rot, ground.height(p)]
     ms = instance_stats(p[part == main], ground, config)
     ms.view = stats.view
     if check(ms, config) is not None:
@@ -570,6 +564,66 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     if not drop.any():
         return None
     return _take_out(xyz, idx, drop[part], ground, stats, config)
+
+
+def _parts_3d(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray, config: FilterConfig,
+              cache: dict | None = None) -> tuple[np.ndarray, int]:
+    """(part of each point, number of parts) of the points ``idx``: their
+    ``FilterConfig.detach_voxel`` voxels in the levelled frame (heights above ground),
+    26-connected. ``cache``: ``id(idx)`` → (idx, part, n), read and filled (a mask that stays
+    whole is asked about before the split, and again with the filter's rules after the joins)."""
+    hit = cache.get(id(idx)) if cache is not None else None
+    if hit is not None and hit[0] is idx:
+        return hit[1], hit[2]
+    p = xyz[idx]
+    q = np.c_[p @ rot, ground.height(p)]
+    v = np.floor((q - q.min(0)) / config.detach_voxel).astype(np.int64)
+    grid = np.zeros(v.max(0) + 1, bool)
+    grid[tuple(v.T)] = True
+    labels, n = ndi.label(grid, structure=np.ones((3, 3, 3)))
+    part = labels[tuple(v.T)]
+    if cache is not None:
+        cache[id(idx)] = (idx, part, n)
+    return part, n
+
+
+# a piece whose only part reaching h_min is narrower than this, with lower things beside it,
+# is one side of a vehicle and clutter: on the development sets' 713 accepted instances
+# (benchmarks/ notes, 60 tune scenes) two pieces had one part reaching h_min and the rest
+# lower, none of them a vehicle alone: a van's side seen over its neighbour beside a trolley
+# (0.40 m wide, 46 % background) and a car in two parts (0.63 m, 3 %)
+_SLIVER_PART_WIDTH = 0.5
+
+
+def _sliver_beside_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray,
+                                config: FilterConfig, cache: dict | None = None) -> str | None:
+    """Why a piece is no vehicle — its 3D parts (:func:`_parts_3d`) of ``_DETACH_MIN_POINTS``
+    or more are one that reaches ``h_min`` (99th percentile of its heights), a sliver
+    narrower than ``_SLIVER_PART_WIDTH``, and others lower than ``h_min`` (a trolley, a
+    scooter, a kerb beside one side of a vehicle the BEV joined to them) — or None. Neither
+    kind of part is a vehicle alone (too narrow, too low); their union is vehicle-shaped only
+    through the gap between them."""
+    part, n = _parts_3d(xyz, idx, ground, rot, config, cache)
+    if n < 2:
+        return None
+    counts = np.bincount(part, minlength=n + 1)
+    big = np.flatnonzero(counts >= _DETACH_MIN_POINTS)
+    big = big[big > 0]
+    if len(big) < 2:
+        return None
+    h = ground.height(xyz[idx])
+    order = np.argsort(part, kind="stable")
+    bounds = np.searchsorted(part[order], np.arange(n + 2))
+    tops = np.array([np.percentile(h[order[bounds[c]:bounds[c + 1]]], 99) for c in big])
+    tall = big[tops >= config.h_min]
+    if len(tall) != 1:
+        return None
+    rows = order[bounds[tall[0]]:bounds[tall[0] + 1]]
+    width = footprint(xyz[idx[rows]] @ rot)[1]
+    if width >= _SLIVER_PART_WIDTH:
+        return None
+    return (f"its only part reaching h_min {config.h_min:g} m is {width:.2f} m wide (< {_SLIVER_PART_WIDTH:g}), "
+            f"the rest lower: one side of a vehicle beside lower things, no vehicle")
 
 
 def _stats_of_kept(xyz: np.ndarray, kept: np.ndarray, ground: Plane, config: FilterConfig,

@@ -882,3 +882,34 @@ def test_after_its_ghosts_go_an_instance_is_judged_on_what_it_keeps(end_view_min
     else:
         assert after.stats == before.stats and after.stats.off_surface == 0
         np.testing.assert_array_equal(after.indices, before.indices)
+
+
+@pytest.mark.parametrize("case", ["a van's side and a trolley", "a car and a pallet"])
+def test_one_side_of_a_vehicle_beside_a_trolley_is_no_vehicle(rng, case):
+    """One lifted mask: the upper side of a van seen over its neighbour (2.7 m long, 12 cm
+    thick, 0.9–1.9 m up) and, 1 m off it, a trolley at 25° (0.9 m × 0.6 m, 1 m tall). Their
+    rectangle is 2.7 m × 1.6 m and 1.9 m tall, a vehicle to Eq. 2 and the width bounds (a
+    development set: such a pair accepted, 46 % background); in 3D they are two parts, the
+    only one reaching h_min a sliver: refused with that reason (fails without it; with the
+    rule off, ``detach_voxel`` 0, it is accepted). A car with a pallet beside it (two parts
+    too, the tall one 1.8 m wide) stays a vehicle."""
+    if case == "a car and a pallet":
+        body = _box(rng, 20000, (0.0, 0.0, 0.3), (4.5, 1.8, 1.5))
+        low = _box(rng, 1500, (1.5, 2.1, 0.1), (2.3, 2.9, 0.4))
+    else:
+        body = _box(rng, 3000, (0.0, 0.0, 0.9), (2.7, 0.12, 1.9))
+        low = _box(rng, 1500, (-0.45, -0.3, 0.1), (0.45, 0.3, 1.0))
+        a = np.radians(25)
+        low[:, :2] = low[:, :2] @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]]) + [1.3, 1.2]
+    xyz = np.concatenate([body, low])
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+    mask = [InstanceMask(bev.count > 0, 1.0, "test")]
+    (inst,) = lift_and_filter(xyz, bev, mask, FLAT, FilterConfig(ghost_voxel=0))
+    if case == "a car and a pallet":
+        assert inst.accepted, inst.reason
+        assert inst.stats.width == pytest.approx(1.8, abs=0.05)
+    else:
+        assert not inst.accepted
+        assert inst.reason.startswith("its only part reaching h_min 1.25 m is 0.12 m wide (< 0.5)")
+        (whole,) = lift_and_filter(xyz, bev, mask, FLAT, FilterConfig(ghost_voxel=0, detach_voxel=0))
+        assert whole.accepted and whole.stats.length == pytest.approx(2.7, abs=0.05)
