@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse
 
-from .preprocess import Plane
+from .preprocess import Plane, column_max, column_min
 
 
 def leveling_rotation(normal) -> np.ndarray:
@@ -152,8 +152,8 @@ def rasterize(xyz: np.ndarray, ground: Plane, *, resolution: float = 0.05,
     lev = xyz @ rot[:2].T  # levelled x, y only
     h = ground.height(xyz)
     if n:
-        lo = lev.min(axis=0) - pad * resolution
-        hi = lev.max(axis=0) + pad * resolution
+        lo = column_min(lev) - pad * resolution
+        hi = column_max(lev) + pad * resolution
     else:
         lo, hi = np.zeros(2), np.full(2, resolution)
     width, height_px = (np.floor((hi - lo) / resolution).astype(np.int64) + 1)

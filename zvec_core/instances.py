@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 from .bev import BODY_BAND, BEVImage, gather_csr, leveling_rotation
 from .complete._clean import observed_spacing, off_surface
 from .config import FilterConfig, worker_threads
-from .preprocess import Plane, voxel_keys
+from .preprocess import Plane, column_max, column_min, voxel_keys
 from .segment import InstanceMask
 
 
@@ -257,14 +257,14 @@ def _alone_end_view(xyz: np.ndarray, rot: np.ndarray, items: list, k: int, confi
         if j == k or (np.hypot(*(np.asarray(near_stats.center_xy) - centre))
                       > (_diagonal(near_stats) + _diagonal(stats)) / 2 + reach):
             continue  # (its footprint is out of reach)
-        q = xyz[other] @ rot - centre
+        q = xyz.take(other, axis=0) @ rot - centre
         near = (np.abs(q @ across) < stats.length / 4) & (np.abs(q @ depth) < reach)
         if np.count_nonzero(near) >= 20:
             return False
     # and it fills its footprint (the end face with the bonnet or boot lid behind it, seen
     # from above): two stretches of wall meeting at a corner, left by the wall pass, are two
     # lines in theirs
-    q = xyz[idx] @ rot - centre
+    q = xyz.take(idx, axis=0) @ rot - centre
     cells = np.unique(np.floor(np.c_[q @ across, q @ depth] / _FILL_CELL).astype(np.int64), axis=0)
     return len(cells) * _FILL_CELL ** 2 >= _END_FACE_MIN_FILL * stats.length * stats.width
 
@@ -314,9 +314,10 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
 
     def parts(lift):
         idx, score = lift
-        xy = xyz[idx] @ rot
+        p = xyz.take(idx, axis=0)  # (a gather: 3 × fancy indexing's speed on (N, 3) here)
+        xy = p @ rot
         fp = footprint(xy)  # (the split's and, when it stays whole, the instance's)
-        whole = instance_stats(xyz[idx], ground, config, fp)  # (its stats when it stays whole)
+        whole = instance_stats(p, ground, config, fp)  # (its stats when it stays whole)
         if config.detach_voxel > 0 and _may_split(fp, config):
             # a motorcycle or a trolley the BEV joined to a vehicle tilts the mask's rectangle,
             # and the split then cuts the vehicle across (a van seen as an L, a motorcycle 1 m
@@ -327,9 +328,9 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
                                            cache=parts3d)
             if trimmed is not None:
                 idx, whole = trimmed
-                xy = xyz[idx] @ rot
+                xy = xyz.take(idx, axis=0) @ rot
                 fp = footprint(xy)
-        return [(part, score, whole if part is idx else instance_stats(xyz[part], ground, config))
+        return [(part, score, whole if part is idx else instance_stats(xyz.take(part, axis=0), ground, config))
                 for part in _split_wide(xy, idx, config, fp=fp)]
 
     split = [t for each in _in_threads(parts, lifted) for t in each]  # each mask on its own
@@ -344,8 +345,9 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         idx, score, stats = split[k]
         if is_end_view(stats, config) or _alone_end_view(xyz, rot, split, k, config):
             stats.view = "end"
-        reason = (check(stats, config) or _row_of_small_things(xyz[idx] @ rot, config, stats.yaw_deg, stats.height)
-                  or _end_without_a_top(xyz[idx], ground, rot, stats, config))
+        p = xyz.take(idx, axis=0)
+        reason = (check(stats, config) or _row_of_small_things(p @ rot, config, stats.yaw_deg, stats.height)
+                  or _end_without_a_top(p, ground, rot, stats, config))
         if reason is None and config.detach_voxel > 0:
             reason = _sliver_beside_lower_things(xyz, idx, ground, rot, config, parts3d)
         if reason is None and config.detach_voxel > 0:
@@ -387,7 +389,7 @@ def _give_back_off_surface(xyz: np.ndarray, instances: list[Instance], ground: P
         return
 
     def give_back(inst: Instance) -> tuple[np.ndarray, InstanceStats | None]:
-        off = _off_surface_returns(xyz[inst.indices], config.ghost_voxel)
+        off = _off_surface_returns(xyz.take(inst.indices, axis=0), config.ghost_voxel)
         if not off.any():
             return off, None
         return off, _stats_of_kept(xyz, inst.indices[~off], ground, config, inst.stats,
@@ -538,7 +540,7 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     candidates = candidates[(candidates != main) & (candidates > 0)]
     if not len(candidates):
         return None  # (most vehicles: one part and a few strays)
-    p = xyz[idx]
+    p = xyz.take(idx, axis=0)
     q = np.c_[p @ rot, ground.height(p)]
     ms = instance_stats(p[part == main], ground, config)
     ms.view = stats.view
@@ -575,10 +577,10 @@ def _parts_3d(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray, 
     hit = cache.get(id(idx)) if cache is not None else None
     if hit is not None and hit[0] is idx:
         return hit[1], hit[2]
-    p = xyz[idx]
+    p = xyz.take(idx, axis=0)
     q = np.c_[p @ rot, ground.height(p)]
-    v = np.floor((q - q.min(0)) / config.detach_voxel).astype(np.int64)
-    grid = np.zeros(v.max(0) + 1, bool)
+    v = np.floor((q - column_min(q)) / config.detach_voxel).astype(np.int64)
+    grid = np.zeros(column_max(v) + 1, bool)
     grid[tuple(v.T)] = True
     labels, n = ndi.label(grid, structure=np.ones((3, 3, 3)))
     part = labels[tuple(v.T)]
@@ -611,7 +613,7 @@ def _sliver_beside_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane,
     big = big[big > 0]
     if len(big) < 2:
         return None
-    h = ground.height(xyz[idx])
+    h = ground.height(xyz.take(idx, axis=0))
     order = np.argsort(part, kind="stable")
     bounds = np.searchsorted(part[order], np.arange(n + 2))
     tops = np.array([np.percentile(h[order[bounds[c]:bounds[c + 1]]], 99) for c in big])
@@ -619,7 +621,7 @@ def _sliver_beside_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane,
     if len(tall) != 1:
         return None
     rows = order[bounds[tall[0]]:bounds[tall[0] + 1]]
-    width = footprint(xyz[idx[rows]] @ rot)[1]
+    width = footprint(xyz.take(idx[rows], axis=0) @ rot)[1]
     if width >= _SLIVER_PART_WIDTH:
         return None
     return (f"its only part reaching h_min {config.h_min:g} m is {width:.2f} m wide (< {_SLIVER_PART_WIDTH:g}), "
@@ -631,7 +633,7 @@ def _stats_of_kept(xyz: np.ndarray, kept: np.ndarray, ground: Plane, config: Fil
     """The statistics of the points ``kept`` of an instance whose statistics were ``stats``:
     refitted to them, with what the filter knew of it carried over (its view, the points it
     took out before) and ``detached`` / ``off_surface`` more taken out now."""
-    st = instance_stats(xyz[kept], ground, config)
+    st = instance_stats(xyz.take(kept, axis=0), ground, config)
     st.view, st.detached, st.off_surface = stats.view, stats.detached + detached, stats.off_surface + off_surface
     return st
 
@@ -678,7 +680,7 @@ def _trim_side_sliver(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.n
     most a quarter of the points and the rest still passes the filter seen in full."""
     if stats.view != "full":
         return None
-    p = xyz[idx]
+    p = xyz.take(idx, axis=0)
     centre, axes = _frame(stats)
     a = (((p @ rot) - centre) @ axes.T)[:, 1]
     lo, hi = np.percentile(a, [0.2, 99.8])
@@ -733,21 +735,23 @@ def _refuse_overlapping(instances: list[Instance]) -> None:
     instance that had taken two, and at a fifth of the footprint instead of 0.3, 2 sparse
     true vehicles beside dense ones. (A 0.29 overlap — a piece of two vehicles' far ends at
     a third of their density — is still accepted.)"""
-    kept = []
+    kept, kept_centres, kept_diagonals = [], [], []
     for inst in sorted((i for i in instances if i.accepted), key=lambda i: -i.stats.n_points):
         st = inst.stats
         centre, axes = _frame(st)
+        # (the ones within reach, all at once: the loop below reads those only)
+        c_kept = np.array(kept_centres).reshape(-1, 2)
+        reach = np.hypot(c_kept[:, 0] - centre[0], c_kept[:, 1] - centre[1]) <= (_diagonal(st) + np.array(kept_diagonals)) / 2
         u = np.arange(-st.length / 2, st.length / 2, _FILL_CELL) + _FILL_CELL / 2
         v = np.arange(-st.width / 2, st.width / 2, _FILL_CELL) + _FILL_CELL / 2
         cells = centre + np.stack(np.meshgrid(u, v), -1).reshape(-1, 2) @ axes  # its footprint
         covered = np.zeros(len(cells), bool)
         density = _density(st)
         denser, over = True, []
-        for other in kept:
+        for j in np.flatnonzero(reach):
+            other = kept[j]
             o = other.stats
             c, ax = _frame(o)
-            if np.hypot(*(c - centre)) > (_diagonal(st) + _diagonal(o)) / 2:
-                continue  # (out of reach)
             local = np.abs((cells - c) @ ax.T)
             inside = (local[:, 0] <= o.length / 2) & (local[:, 1] <= o.width / 2)
             if inside.mean() > 0.05:
@@ -760,6 +764,8 @@ def _refuse_overlapping(instances: list[Instance]) -> None:
                            f"{', '.join(map(str, over))} (vehicles do not overlap), at a fraction of their density")
         else:
             kept.append(inst)
+            kept_centres.append(centre)
+            kept_diagonals.append(_diagonal(st))
 
 
 # the tallest of the small things side by side: touring motorcycles with their screens up
@@ -957,7 +963,7 @@ def _join_halves(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceS
         if a in used or b in used:
             continue
         idx = np.concatenate([items[a][0], items[b][0]])
-        u = instance_stats(xyz[idx], ground, config)
+        u = instance_stats(xyz.take(idx, axis=0), ground, config)
         if check(u, config) is None and not is_end_view(u, config):
             used |= {a, b}
             out.append((idx, max(items[a][1], items[b][1]), u))
@@ -1000,12 +1006,12 @@ def _part_across_row(xyz: np.ndarray, items: list[tuple[np.ndarray, float, Insta
             others = [i for i, w in enumerate(whole) if w != k]
             row = _row_axis(centres[others], yaws[others], np.asarray(stats.center_xy))
             if row is not None:
-                cut = _row_gap_cut(xyz[idx], ground, rot, row, config)
+                cut = _row_gap_cut(xyz.take(idx, axis=0), ground, rot, row, config)
         if cut is None:
             out.append(item)
             continue
         for part in (idx[cut], idx[~cut]):
-            out.append((part, score, instance_stats(xyz[part], ground, config)))
+            out.append((part, score, instance_stats(xyz.take(part, axis=0), ground, config)))
     return out
 
 
@@ -1093,23 +1099,24 @@ def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceSta
     xy_of, trees, boxes = {}, {}, {}
 
     def piece(k: int):
-        if k not in trees:
-            xy = xyz[items[k][0]] @ rot
+        if k not in boxes:
+            xy = xyz.take(items[k][0], axis=0) @ rot
             xy_of[k] = xy[:: max(1, len(xy) // 1500)]
-            trees[k] = cKDTree(xy_of[k])
-            boxes[k] = (xy.min(0), xy.max(0))
-        return xy_of[k], trees[k], boxes[k]
+            boxes[k] = (column_min(xy), column_max(xy))
+        return xy_of[k], boxes[k]
 
     def gap(a: int, b: int) -> float | None:
         if np.hypot(*np.subtract(st[a].center_xy, st[b].center_xy)) > config.l_max:
             return None
-        (_, _, (lo_a, hi_a)), (xb, _, (lo_b, hi_b)) = piece(a), piece(b)
+        (_, (lo_a, hi_a)), (xb, (lo_b, hi_b)) = piece(a), piece(b)
         if np.any(np.maximum(lo_a - hi_b, lo_b - hi_a) > config.join_max_gap):
             return None
         # (only b's points in a's box grown by the gap can be within it of a's)
         xb = xb[np.all((xb >= lo_a - config.join_max_gap) & (xb <= hi_a + config.join_max_gap), axis=1)]
         if not len(xb):
             return None
+        if a not in trees:  # (built for the pieces a pair needs it of only)
+            trees[a] = cKDTree(xy_of[a])
         d, _ = trees[a].query(xb, k=1, distance_upper_bound=config.join_max_gap)
         return float(d.min()) if np.isfinite(d.min()) else None
 
@@ -1142,8 +1149,8 @@ def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceSta
         else:
             near = np.arange(len(xyz))
         near = near[(owner[near] != a) & (owner[near] != b)]
-        rel = (xyz[near] @ rot - np.asarray(u.center_xy)) @ axes
-        hh = ground.height(xyz[near])
+        rel = (xyz.take(near, axis=0) @ rot - np.asarray(u.center_xy)) @ axes
+        hh = ground.height(xyz.take(near, axis=0))
         inside = ((np.abs(rel[:, 0]) <= u.length / 2) & (np.abs(rel[:, 1]) <= u.width / 2)
                   & (hh >= config.elevated_height - 0.2) & (hh <= 1.0))
         return int(np.count_nonzero(inside))
@@ -1165,7 +1172,7 @@ def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceSta
                         or max(w, h) < _JOIN_MIN_LENGTH):
                     tried[(a, b)] = False
                     continue
-            u = union.get((a, b)) or instance_stats(xyz[idx], ground, config)
+            u = union.get((a, b)) or instance_stats(xyz.take(idx, axis=0), ground, config)
             union[(a, b)] = u
             # a refusal for the shape or what lies between stands until a piece changes; for
             # the row it is asked again after each join (a joined vehicle joins the row)

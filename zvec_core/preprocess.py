@@ -296,11 +296,22 @@ def height_band(xyz: np.ndarray, ground: Plane, config: BandConfig | None = None
 # ---------------------------------------------------------------------------- denoise
 
 
+def column_min(a: np.ndarray) -> np.ndarray:
+    """``a.min(axis=0)`` of an (N, D) array, one column at a time: numpy reduces the first
+    axis of a narrow array in steps of D elements, 10–20 × slower here for D = 2 or 3."""
+    return np.array([a[:, j].min() for j in range(a.shape[1])], dtype=a.dtype)
+
+
+def column_max(a: np.ndarray) -> np.ndarray:
+    """``a.max(axis=0)``, as :func:`column_min`."""
+    return np.array([a[:, j].max() for j in range(a.shape[1])], dtype=a.dtype)
+
+
 def voxel_keys(xyz: np.ndarray, voxel: float) -> np.ndarray:
     """(N,) int64: each point's voxel (cubes of ``voxel`` from the points' lower corner) as
     one flat key; equal keys, same voxel."""
-    ijk = np.floor((xyz - xyz.min(axis=0)) / voxel).astype(np.int64)
-    dims = ijk.max(axis=0) + 1
+    ijk = np.floor((xyz - column_min(xyz)) / voxel).astype(np.int64)
+    dims = column_max(ijk) + 1
     return (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
 
 
