@@ -12,6 +12,7 @@ from zvec_core.instances import check, instance_stats, lift_and_filter
 from zvec_core.metrics import instance_scores
 from zvec_core.preprocess import Plane, preprocess
 from zvec_core.segment import get_segmenter
+from zvec_core.segment._classical import _row_ends
 from zvec_core.segment._sam3 import Sam3Segmenter, _crop, merge_masks, tile_origins
 from zvec_core.synth import CLASSES, GarageConfig, make_garage
 
@@ -388,3 +389,24 @@ def test_sam3_mask_of_a_nose_against_the_wall_loses_the_wall(segmented):
     m = refined[0].mask
     assert not m[100:104].any()  # not one wall pixel
     assert m[10:100, 40:76].all() and m.sum() == 90 * 36  # every car pixel, nothing else
+
+
+def test_the_ends_of_each_row_of_pixels_hold_their_hull():
+    # (the segmenter's rectangles and hulls are fitted to these few: OpenCV gives the same)
+    import cv2
+
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        shape = (int(rng.integers(1, 40)), int(rng.integers(1, 40)))
+        mask = rng.random(shape) < rng.uniform(0.05, 1.0)
+        if rng.random() < 0.3:  # a rotated bar: long straight edges, many collinear pixels
+            rr, cc = np.indices(shape)
+            mask = np.abs((rr - shape[0] / 2) * 0.6 - (cc - shape[1] / 2) * 0.8) < rng.uniform(1, 6)
+        rc = np.argwhere(mask)
+        ends = _row_ends(rc)
+        assert len(ends) <= len(rc) and (len(rc) < 3 or len(ends) <= 2 * len(np.unique(rc[:, 0])))
+        if len(rc) < 3:
+            continue
+        full, few = rc[:, ::-1].astype(np.float32), ends[:, ::-1].astype(np.float32)
+        assert cv2.minAreaRect(full) == cv2.minAreaRect(few)
+        assert np.array_equal(cv2.convexHull(full), cv2.convexHull(few))

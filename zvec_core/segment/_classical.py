@@ -252,7 +252,7 @@ def _unite_bodies(labels: np.ndarray, body: np.ndarray, returns: np.ndarray, res
     boxes = ndi.find_objects(comps)
     new = []
     for c in cut:
-        yx = np.argwhere(comps[boxes[c - 1]] == c).astype(np.float32)
+        yx = _row_ends(np.argwhere(comps[boxes[c - 1]] == c)).astype(np.float32)
         (_, _), (w, h), _ = cv2.minAreaRect(yx)
         if min(w, h) * res <= max_size[0] and max(w, h) * res <= max_size[1]:
             new.append(c)
@@ -307,7 +307,7 @@ def _gap_strips(elevated: np.ndarray, closed: np.ndarray, res: float,
         if box is None or max(box[0].stop - box[0].start, box[1].stop - box[1].start) < 0.7 * long_px:
             continue
         sub = labels[box] == lab
-        pts = np.argwhere(sub)[:, ::-1].astype(np.float32)
+        pts = _row_ends(np.argwhere(sub))[:, ::-1].astype(np.float32)
         (_, _), (w, h), _ = cv2.minAreaRect(pts)
         if max(w, h) + 1 >= long_px and min(w, h) + 1 <= wide_px:
             out[box] |= sub
@@ -328,7 +328,7 @@ def _roof_holes(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> 
         if box is None or area[lab] > cfg.max_hole_area:
             continue
         sub = holes[box] == lab
-        pts = np.argwhere(sub)[:, ::-1].astype(np.float32)
+        pts = _row_ends(np.argwhere(sub))[:, ::-1].astype(np.float32)
         if len(pts) >= 3:
             (_, _), (w, h), _ = cv2.minAreaRect(pts)
             length, wide = (max(w, h) + 1) * res, (min(w, h) + 1) * res
@@ -349,7 +349,7 @@ def _hull_fill(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
         if box is None:
             continue
         sub = labels[box] == lab
-        pts = np.argwhere(sub)[:, ::-1].astype(np.int32)
+        pts = _row_ends(np.argwhere(sub))[:, ::-1].astype(np.int32)
         if len(pts) < 3:
             continue
         (_, _), (w, h), _ = cv2.minAreaRect(pts.astype(np.float32))
@@ -383,11 +383,11 @@ def _long_thin(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
     for lab, box in enumerate(ndi.find_objects(labels), start=1):
         if box is None:
             continue
-        sub = labels[box] == lab
         extent = max(box[0].stop - box[0].start, box[1].stop - box[1].start) * res
         if extent <= cfg.merge_max_length:
             continue
-        pts = np.argwhere(sub)[:, ::-1].astype(np.float32)
+        sub = labels[box] == lab
+        pts = _row_ends(np.argwhere(sub))[:, ::-1].astype(np.float32)
         (_, _), (w, h), angle = cv2.minAreaRect(pts)
         if (max(w, h) + 1) * res > cfg.merge_max_length:
             length = int(round(cfg.merge_max_length / res))
@@ -551,7 +551,7 @@ def _pillars(bev: BEVImage, res: float, cfg: ClassicalSegmenterConfig) -> np.nda
             if (piece.sum() < _PILLAR_MIN_PIECE
                     or max(pbox[0].stop - pbox[0].start, pbox[1].stop - pbox[1].start) > limit):
                 continue
-            (_, _), (w, h), _ = cv2.minAreaRect(np.argwhere(piece)[:, ::-1].astype(np.float32))
+            (_, _), (w, h), _ = cv2.minAreaRect(_row_ends(np.argwhere(piece))[:, ::-1].astype(np.float32))
             if (min(w, h) + 1) * res >= _PILLAR_MIN_ACROSS:  # two faces, an L: not a stretch of a side
                 out[box][pbox] |= piece
     if out.any():
@@ -559,10 +559,23 @@ def _pillars(bev: BEVImage, res: float, cfg: ClassicalSegmenterConfig) -> np.nda
     return out
 
 
+def _row_ends(rc: np.ndarray) -> np.ndarray:
+    """Of pixels (row, column) in row-major order (as ``np.argwhere`` gives them), the first
+    and the last of each row: every vertex of their convex hull is one (a pixel between two
+    of its row lies on the segment that joins them), so the hull and the minimum-area
+    rectangle of these few are those of all (OpenCV's hull is the dearest part of both)."""
+    if len(rc) < 3:
+        return rc
+    change = rc[1:, 0] != rc[:-1, 0]  # (between i and i + 1)
+    keep = np.ones(len(rc), bool)
+    keep[1:-1] = change[:-1] | change[1:]  # the first of its row, or the last
+    return rc[keep]
+
+
 def _fill_score(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> float:
     """Share of the mask's minimum-area rectangle it fills; ``origin``: the (row, column) of
     the mask's first pixel in the image (the rectangle is fitted in image coordinates)."""
-    pts = (np.argwhere(mask) + origin)[:, ::-1].astype(np.float32)
+    pts = (_row_ends(np.argwhere(mask)) + origin)[:, ::-1].astype(np.float32)
     if len(pts) < 3:
         return 0.0
     (_, _), (w, h), _ = cv2.minAreaRect(pts)
@@ -611,7 +624,7 @@ def _merge(pieces: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> np.
         if lab == 0:
             continue
         idx = order[s0 : s0 + c]
-        pts = np.stack([idx % width, idx // width], 1).astype(np.float32)
+        pts = _row_ends(np.stack([idx // width, idx % width], 1))[:, ::-1].astype(np.float32)
         hull = cv2.convexHull(pts).reshape(-1, 2) if len(pts) >= 3 else pts
         items[int(lab)] = _Piece(int(lab), hull, int(c))
     if len(items) < 2:
