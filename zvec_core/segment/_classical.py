@@ -303,7 +303,10 @@ def _gap_strips(elevated: np.ndarray, closed: np.ndarray, res: float,
     labels, n = ndi.label(bridged)
     long_px = cfg.gap_min_length / res
     wide_px = 2 * cfg.close_radius / res + 2
-    for lab, box in enumerate(ndi.find_objects(labels), start=1):
+    boxes = ndi.find_objects(labels)
+    # (a run spanning k pixels holds k of them at least: the few large enough are looked at)
+    for lab in np.flatnonzero(np.bincount(labels.ravel(), minlength=n + 1)[1:] >= 0.7 * long_px) + 1:
+        box = boxes[lab - 1]
         if box is None or max(box[0].stop - box[0].start, box[1].stop - box[1].start) < 0.7 * long_px:
             continue
         sub = labels[box] == lab
@@ -380,7 +383,10 @@ def _long_thin(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
     thin = mask & ~cv2.morphologyEx(solid, cv2.MORPH_OPEN, kernel).astype(bool)
     labels, n = ndi.label(thin, structure=np.ones((3, 3)))
     out = np.zeros(mask.shape, bool)
-    for lab, box in enumerate(ndi.find_objects(labels), start=1):
+    boxes = ndi.find_objects(labels)
+    # (a part spanning k pixels holds k of them at least: the few large enough are looked at)
+    for lab in np.flatnonzero(np.bincount(labels.ravel(), minlength=n + 1)[1:] * res > cfg.merge_max_length) + 1:
+        box = boxes[lab - 1]
         if box is None:
             continue
         extent = max(box[0].stop - box[0].start, box[1].stop - box[1].start) * res
