@@ -100,7 +100,8 @@ class BEVImage:
         """
         if mask.shape != self.shape:
             raise ValueError(f"mask shape {mask.shape} != image shape {self.shape}")
-        pixels = np.flatnonzero(mask.ravel() & (self.count.ravel() > 0))
+        pixels = np.flatnonzero(mask)  # (then the occupied ones: not a whole-image pass per mask)
+        pixels = pixels[self.count.ravel()[pixels] > 0]
         return gather_csr(self.indptr, self.indices, pixels)
 
     def pixel_xy(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:

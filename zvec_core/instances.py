@@ -306,14 +306,15 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     """Lift every mask to its points and apply the filter; ids follow the order of
     decreasing point count (largest first), accepted and rejected alike."""
     config = config or FilterConfig()
-    lifted = [(bev.points_of(m.mask), m.score) for m in masks]
+    lifted = [(m.mask, m.score) for m in masks]  # (lifted to their points in the threads below)
     # one instance too wide or too long for a vehicle is tried as two, at the emptiest gap
     # (two neighbours joined through their mirrors, nose to nose across a wheel stop)
     rot = leveling_rotation(ground.normal)[:2].T
     parts3d: dict = {}  # (each piece's 3D parts, labelled once: _parts_3d)
 
     def parts(lift):
-        idx, score = lift
+        mask, score = lift
+        idx = bev.points_of(mask)
         p = xyz.take(idx, axis=0)  # (a gather: 3 × fancy indexing's speed on (N, 3) here)
         xy = p @ rot
         fp = footprint(xy)  # (the split's and, when it stays whole, the instance's)
@@ -389,11 +390,12 @@ def _give_back_off_surface(xyz: np.ndarray, instances: list[Instance], ground: P
         return
 
     def give_back(inst: Instance) -> tuple[np.ndarray, InstanceStats | None]:
-        off = _off_surface_returns(xyz.take(inst.indices, axis=0), config.ghost_voxel)
+        p = xyz.take(inst.indices, axis=0)
+        off = _off_surface_returns(p, config.ghost_voxel)
         if not off.any():
             return off, None
         return off, _stats_of_kept(xyz, inst.indices[~off], ground, config, inst.stats,
-                                   off_surface=int(off.sum()))
+                                   off_surface=int(off.sum()), points=p[~off])
 
     done = _in_threads(give_back, accepted)
     for inst, (off, stats) in zip(accepted, done):
@@ -629,11 +631,13 @@ def _sliver_beside_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane,
 
 
 def _stats_of_kept(xyz: np.ndarray, kept: np.ndarray, ground: Plane, config: FilterConfig,
-                   stats: InstanceStats, *, detached: int = 0, off_surface: int = 0) -> InstanceStats:
+                   stats: InstanceStats, *, detached: int = 0, off_surface: int = 0,
+                   points: np.ndarray | None = None) -> InstanceStats:
     """The statistics of the points ``kept`` of an instance whose statistics were ``stats``:
     refitted to them, with what the filter knew of it carried over (its view, the points it
-    took out before) and ``detached`` / ``off_surface`` more taken out now."""
-    st = instance_stats(xyz.take(kept, axis=0), ground, config)
+    took out before) and ``detached`` / ``off_surface`` more taken out now. ``points``:
+    ``xyz[kept]`` when the caller has them."""
+    st = instance_stats(xyz.take(kept, axis=0) if points is None else points, ground, config)
     st.view, st.detached, st.off_surface = stats.view, stats.detached + detached, stats.off_surface + off_surface
     return st
 
@@ -998,21 +1002,19 @@ def _part_across_row(xyz: np.ndarray, items: list[tuple[np.ndarray, float, Insta
     683 / 681 / 680 of 704 vehicles, false instances 15 each; without it 676 and 16."""
     st = [s for _, _, s in items]
     whole, centres, yaws = _whole_vehicles(st, config)
-    out = []
-    for k, item in enumerate(items):
-        idx, score, stats = item
-        cut = None
+
+    def pieces(k: int) -> list:  # (reads the statistics above only: each piece in a thread)
+        idx, score, stats = items[k]
         if stats.n_points >= 2 * config.n_min and stats.width >= 1.0:
             others = [i for i, w in enumerate(whole) if w != k]
             row = _row_axis(centres[others], yaws[others], np.asarray(stats.center_xy))
-            if row is not None:
-                cut = _row_gap_cut(xyz.take(idx, axis=0), ground, rot, row, config)
-        if cut is None:
-            out.append(item)
-            continue
-        for part in (idx[cut], idx[~cut]):
-            out.append((part, score, instance_stats(xyz.take(part, axis=0), ground, config)))
-    return out
+            cut = _row_gap_cut(xyz.take(idx, axis=0), ground, rot, row, config) if row is not None else None
+            if cut is not None:
+                return [(part, score, instance_stats(xyz.take(part, axis=0), ground, config))
+                        for part in (idx[cut], idx[~cut])]
+        return [items[k]]
+
+    return [t for each in _in_threads(pieces, list(range(len(items)))) for t in each]
 
 
 def _row_gap_cut(p: np.ndarray, ground: Plane, rot: np.ndarray, row: float, config: FilterConfig,
@@ -1124,10 +1126,12 @@ def _join_ends(xyz: np.ndarray, items: list[tuple[np.ndarray, float, InstanceSta
     live = [k for k in range(len(items)) if alive[k]]
     if len(live) >= 2:
         near = cKDTree(np.array([st[k].center_xy for k in live])).query_pairs(config.l_max)
-        for i, j in near:
-            a, b = sorted((live[i], live[j]))
-            if (g := gap(a, b)) is not None:
-                pairs[(a, b)] = g
+        candidates = [tuple(sorted((live[i], live[j]))) for i, j in near]
+        # (in threads: each pair's gap reads the two pieces only; the pieces' points, boxes and
+        # trees are cached as they are first needed, the same whichever thread makes them)
+        for ab, g in zip(candidates, _in_threads(lambda ab: gap(*ab), candidates)):
+            if g is not None:
+                pairs[ab] = g
 
     owner = np.full(len(xyz), -1, np.int32)
     for k, (idx, _, _) in enumerate(items):
