@@ -2,12 +2,18 @@
 
     .venv/bin/python -m benchmarks.segment [--seeds 0 1 2 3 4 5] [--set classical.close_radius=0.1]
                                            [--set filter.ghost_voxel=0]
+    .venv/bin/python -m benchmarks.segment --stage [--repeats 5]
 
 Each garage is the default 36 m × 30 m level with 30 vehicles (perpendicular rows
 nose-in/nose-out, one row of 60° angled bays, neighbours down to 0.4 m apart); odd seeds
 are ramps (3 % slope, no ceiling on seed 3), seed 4 is tilted 3°. Scored over the points
 that reached segmentation (after preprocessing), IoU ≥ 0.5 matches. Also times the
 rasteriser on a 10 M-point cloud (target ≤ 2 s).
+
+``--stage``: only the segment stage's timed part (BEV + segmenter + filter, as
+``tasks.stages.segment_scan`` times it) on ``benchmarks.pipeline``'s 10 M-point garage
+(seed 11, preprocessed), best of ``--repeats`` against issue 15's 2 s per 10 M points. The
+machine's speed drifts by ±25 % within an hour: compare code by alternating runs.
 """
 
 from __future__ import annotations
@@ -49,7 +55,12 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[],
                     help="config overrides key=value: segment config, or filter.KEY for the filter's")
     ap.add_argument("--no-raster-timing", action="store_true")
+    ap.add_argument("--stage", action="store_true", help="time the segment stage on the 10 M-point garage only")
+    ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
+    if args.stage:
+        stage_timing(args.repeats)
+        return
     seg_cfg = load_config(SegmentConfig, _settings([p for p in args.set if not p.startswith("filter.")]))
     filt_cfg = FilterConfig.model_validate(_settings([p[len("filter."):] for p in args.set if p.startswith("filter.")]))
     segmenter = get_segmenter(seg_cfg)
@@ -90,6 +101,37 @@ def main() -> None:
         t = min(times)
         print(f"\nrasterise 10 M points at 5 cm: {t:.2f} s, best of 3 (target 2 s, ratio {t / 2:.2f}; "
               f"all: {', '.join(f'{x:.2f}' for x in times)})")
+
+
+def stage_timing(repeats: int, n: int = 10_000_000) -> dict:
+    """Best-of-``repeats`` seconds of rasterise, segment and filter (and their sum per run) on
+    the preprocessed garage of ``n`` points that ``benchmarks.pipeline`` scans."""
+    import math
+
+    s = math.sqrt(n / 3_000_000)
+    g = make_garage(GarageConfig(seed=11, size=(36.0 * s, 30.0 * s), cars=int(round(30 * s * s)),
+                                 points=n, surface_density=20))
+    cleaned, rec = preprocess(g.cloud)
+    del g
+    cfg = SegmentConfig()
+    segmenter = get_segmenter(cfg)
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        bev = rasterize(cleaned.xyz, rec.ground, resolution=cfg.resolution)
+        t1 = time.perf_counter()
+        masks = segmenter.segment(bev)
+        t2 = time.perf_counter()
+        inst = lift_and_filter(cleaned.xyz, bev, masks, rec.ground, FilterConfig())
+        t3 = time.perf_counter()
+        runs.append((t1 - t0, t2 - t1, t3 - t2, t3 - t0))
+    best = np.min(np.array(runs), axis=0)
+    print(f"segment stage on {len(cleaned):,} preprocessed points of a {n / 1e6:g} M-point garage "
+          f"({sum(i.accepted for i in inst)} accepted of {len(inst)} instances): best of {repeats} — "
+          f"rasterise {best[0]:.2f} s, segment {best[1]:.2f} s, filter {best[2]:.2f} s; "
+          f"total {best[3]:.2f} s (target 2 s, ratio {best[3] / 2:.2f}; all: "
+          f"{', '.join(f'{r[3]:.2f}' for r in runs)})")
+    return {"rasterise": best[0], "segment": best[1], "filter": best[2], "total": best[3]}
 
 
 if __name__ == "__main__":
