@@ -114,7 +114,7 @@ def footprint(xy: np.ndarray) -> tuple[float, float, tuple[float, float], float]
         return float(w), float(h), (float(cx + centre[0]), float(cy + centre[1])), float(angle % 180.0)
     q = xy - centre
     if len(q) > 1000:  # the sample chooses the angle only; extents come from every point
-        q = q[np.random.default_rng(0).choice(len(q), 1000, replace=False)]
+        q = q.take(np.random.default_rng(0).choice(len(q), 1000, replace=False), axis=0)
     lo_k, hi_k = int(0.002 * (len(q) - 1)), int(np.ceil(0.998 * (len(q) - 1)))
 
     def trimmed(angles: np.ndarray) -> np.ndarray:
@@ -555,12 +555,16 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     order = np.argsort(part, kind="stable")
     bounds = np.searchsorted(part[order], np.arange(n + 2))
     drop = np.zeros(n + 1, bool)
+    # along the vehicle and across it: a full view's footprint length lies along it, an end
+    # view's across it (its width is the depth seen)
+    along, across = (1, 0) if ms.view == "end" else (0, 1)
+    half = np.array([ms.length, ms.width]) / 2
     for c in candidates:
         rows = order[bounds[c]:bounds[c + 1]]
-        in_line = (local[rows, 1].max() <= ms.width / 2 + _DETACH_MARGIN
-                   and local[rows, 0].min() <= ms.length / 2 + _DETACH_IN_LINE_GAP)
-        sliver = (np.mean(local[rows, 1] > ms.width / 2 + _DETACH_MARGIN) >= _DETACH_OUTSIDE
-                  and np.ptp(signed[rows, 1]) <= _DETACH_SLIVER)
+        in_line = (local[rows, across].max() <= half[across] + _DETACH_MARGIN
+                   and local[rows, along].min() <= half[along] + _DETACH_IN_LINE_GAP)
+        sliver = (np.mean(local[rows, across] > half[across] + _DETACH_MARGIN) >= _DETACH_OUTSIDE
+                  and np.ptp(signed[rows, across]) <= _DETACH_SLIVER)
         top = np.percentile(q[rows, 2], 99)
         lower = top <= ms.height - _DETACH_LOWER
         drop[c] = (np.mean(outside[rows]) >= _DETACH_OUTSIDE and not in_line and (lower or sliver)

@@ -913,3 +913,19 @@ def test_one_side_of_a_vehicle_beside_a_trolley_is_no_vehicle(rng, case):
         assert inst.reason.startswith("its only part reaching h_min 1.25 m is 0.12 m wide (< 0.5)")
         (whole,) = lift_and_filter(xyz, bev, mask, FLAT, FilterConfig(ghost_voxel=0, detach_voxel=0))
         assert whole.accepted and whole.stats.length == pytest.approx(2.7, abs=0.05)
+
+
+def test_a_thin_thing_beside_an_end_views_side_is_not_its_far_end(rng):
+    """One lifted mask: a van seen at its end (1.9 m across, 1.1 m deep, 2 m tall) and, 0.3 m
+    beyond its side, a board as tall (10 cm thick, 0.7 m deep): apart in 3D. In an end view
+    the footprint's length lies across the vehicle; the detach rule read it along, took the
+    board for the van's own far end "in line" and kept it (the end view 2.3 m across). Read
+    across, the board is a sliver beside the van and goes (fails without it)."""
+    end = _box(rng, 5000, (0.0, 0.0, 0.3), (1.9, 1.1, 2.0))
+    board = np.c_[rng.uniform(2.2, 2.3, 400), rng.uniform(0.2, 0.9, 400), rng.uniform(0.1, 1.95, 400)]
+    xyz = np.concatenate([end, board])
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+    (inst,) = lift_and_filter(xyz, bev, [InstanceMask(bev.count > 0, 1.0, "test")], FLAT, FilterConfig(ghost_voxel=0))
+    assert inst.accepted and inst.stats.view == "end"
+    assert inst.stats.detached == len(board) and inst.indices.max() < len(end)
+    assert inst.stats.length == pytest.approx(1.9, abs=0.05)
