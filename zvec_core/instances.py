@@ -596,10 +596,10 @@ def _parts_3d(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray, 
 
 
 # a piece whose only part reaching h_min is narrower than this, with lower things beside it,
-# is one side of a vehicle and clutter: on the development sets' 713 accepted instances
-# (benchmarks/ notes, 60 tune scenes) two pieces had one part reaching h_min and the rest
-# lower, none of them a vehicle alone: a van's side seen over its neighbour beside a trolley
-# (0.40 m wide, 46 % background) and a car in two parts (0.63 m, 3 %)
+# is one side of a vehicle and clutter: on the 713 accepted instances of 60 development scenes
+# (the tune split's families at five other seeds, README "Segmentation") two pieces had one
+# part reaching h_min and the rest lower, none of them a vehicle alone: a van's side seen over
+# its neighbour beside a trolley (0.40 m wide, 46 % background) and a car in two parts (0.63 m, 3 %)
 _SLIVER_PART_WIDTH = 0.5
 
 
