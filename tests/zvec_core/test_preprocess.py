@@ -11,6 +11,8 @@ from zvec_core.cloud import PointCloud
 from zvec_core.config import BandConfig, DenoiseConfig, PreprocessConfig, load_config
 from zvec_core.errors import ConfigError
 from zvec_core.preprocess import (
+    column_max,
+    column_min,
     detect_outliers,
     denoise,
     fit_boundary_planes,
@@ -239,3 +241,11 @@ def test_a_single_plane_runs_to_an_empty_band(rng):
     plane = PointCloud(np.c_[rng.uniform(0, 20, n), rng.uniform(0, 20, n), rng.normal(0, 0.01, n)])
     cleaned, record = preprocess(plane)
     assert len(cleaned) == 0 and record.counts["ground_and_below"] + record.counts["band"] == n
+
+
+@pytest.mark.parametrize("shape,dtype", [((1, 3), np.float64), ((1000, 2), np.float32), ((77, 3), np.int64)])
+def test_column_bounds_are_numpys_first_axis_min_and_max(shape, dtype):
+    # (the BEV bounds, voxel keys and 3-D parts read them: same values, same dtype)
+    a = (np.random.default_rng(0).normal(size=shape) * 100).astype(dtype)
+    for ours, ref in ((column_min(a), a.min(axis=0)), (column_max(a), a.max(axis=0))):
+        assert ours.dtype == ref.dtype and np.array_equal(ours, ref)

@@ -410,3 +410,16 @@ def test_the_ends_of_each_row_of_pixels_hold_their_hull():
         full, few = rc[:, ::-1].astype(np.float32), ends[:, ::-1].astype(np.float32)
         assert cv2.minAreaRect(full) == cv2.minAreaRect(few)
         assert np.array_equal(cv2.convexHull(full), cv2.convexHull(few))
+
+
+def test_the_pseudo_colour_is_made_when_first_read():
+    # (the classical segmenter never reads it; the SAM 3 backend and the pictures do)
+    import dataclasses
+
+    rng = np.random.default_rng(0)
+    bev = rasterize(rng.uniform([0, 0, 0.1], [6, 4, 1.9], (5000, 3)), Plane(normal=(0.0, 0.0, 1.0), d=0.0))
+    assert bev.__dict__["_rgb"] is None
+    rgb = bev.rgb
+    assert rgb is bev.rgb and np.array_equal(rgb, pseudo_colour(bev.height, bev.band))
+    painted = dataclasses.replace(bev, rgb=np.zeros_like(rgb))
+    assert painted.rgb.sum() == 0 and bev.rgb is rgb
