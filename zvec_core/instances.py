@@ -306,7 +306,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
     """Lift every mask to its points and apply the filter; ids follow the order of
     decreasing point count (largest first), accepted and rejected alike."""
     config = config or FilterConfig()
-    lifted = [(m.mask, m.score) for m in masks]  # (lifted to their points in the threads below)
+    given = [(m.mask, m.score) for m in masks]  # (lifted to their points in the threads below)
     # one instance too wide or too long for a vehicle is tried as two, at the emptiest gap
     # (two neighbours joined through their mirrors, nose to nose across a wheel stop)
     rot = leveling_rotation(ground.normal)[:2].T
@@ -334,7 +334,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         return [(part, score, whole if part is idx else instance_stats(xyz.take(part, axis=0), ground, config))
                 for part in _split_wide(xy, idx, config, fp=fp)]
 
-    split = [t for each in _in_threads(parts, lifted) for t in each]  # each mask on its own
+    split = [t for each in _in_threads(parts, given) for t in each]  # each mask on its own
     if config.row_gap > 0:
         split = _part_across_row(xyz, split, ground, rot, config)
     if config.join_max_gap > 0:
@@ -350,7 +350,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         reason = (check(stats, config) or _row_of_small_things(p @ rot, config, stats.yaw_deg, stats.height)
                   or _end_without_a_top(p, ground, rot, stats, config))
         if reason is None and config.detach_voxel > 0:
-            reason = _sliver_beside_lower_things(xyz, idx, ground, rot, config, parts3d)
+            reason = _sliver_beside_lower_things(xyz, idx, ground, rot, config, parts3d, points=p)
         if reason is None and config.detach_voxel > 0:
             trimmed = _detach_lower_things(xyz, idx, ground, rot, stats, config, cache=parts3d)
             if trimmed is not None:
@@ -552,8 +552,7 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     signed = (q[:, :2] - centre) @ axes.T
     local = np.abs(signed)
     outside = (local[:, 0] > ms.length / 2 + _DETACH_MARGIN) | (local[:, 1] > ms.width / 2 + _DETACH_MARGIN)
-    order = np.argsort(part, kind="stable")
-    bounds = np.searchsorted(part[order], np.arange(n + 2))
+    order, bounds = _grouped(part, n)
     drop = np.zeros(n + 1, bool)
     # along the vehicle and across it: a full view's footprint length lies along it, an end
     # view's across it (its width is the depth seen)
@@ -595,6 +594,13 @@ def _parts_3d(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray, 
     return part, n
 
 
+def _grouped(part: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(order, bounds) of the points by part (:func:`_parts_3d`): part c's points are
+    ``order[bounds[c]:bounds[c + 1]]``."""
+    order = np.argsort(part, kind="stable")
+    return order, np.searchsorted(part[order], np.arange(n + 2))
+
+
 # a piece whose only part reaching h_min is narrower than this, with lower things beside it,
 # is one side of a vehicle and clutter: on the 713 accepted instances of 60 development scenes
 # (the tune split's families at five other seeds, README "Segmentation") two pieces had one
@@ -604,13 +610,14 @@ _SLIVER_PART_WIDTH = 0.5
 
 
 def _sliver_beside_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray,
-                                config: FilterConfig, cache: dict | None = None) -> str | None:
+                                config: FilterConfig, cache: dict | None = None,
+                                points: np.ndarray | None = None) -> str | None:
     """Why a piece is no vehicle — its 3D parts (:func:`_parts_3d`) of ``_DETACH_MIN_POINTS``
     or more are one that reaches ``h_min`` (99th percentile of its heights), a sliver
     narrower than ``_SLIVER_PART_WIDTH``, and others lower than ``h_min`` (a trolley, a
     scooter, a kerb beside one side of a vehicle the BEV joined to them) — or None. Neither
     kind of part is a vehicle alone (too narrow, too low); their union is vehicle-shaped only
-    through the gap between them."""
+    through the gap between them. ``points``: ``xyz[idx]`` when the caller has them."""
     part, n = _parts_3d(xyz, idx, ground, rot, config, cache)
     if n < 2:
         return None
@@ -619,9 +626,8 @@ def _sliver_beside_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane,
     big = big[big > 0]
     if len(big) < 2:
         return None
-    h = ground.height(xyz.take(idx, axis=0))
-    order = np.argsort(part, kind="stable")
-    bounds = np.searchsorted(part[order], np.arange(n + 2))
+    h = ground.height(xyz.take(idx, axis=0) if points is None else points)
+    order, bounds = _grouped(part, n)
     tops = np.array([np.percentile(h[order[bounds[c]:bounds[c + 1]]], 99) for c in big])
     tall = big[tops >= config.h_min]
     if len(tall) != 1:

@@ -310,7 +310,7 @@ def _gap_strips(elevated: np.ndarray, closed: np.ndarray, res: float,
         if box is None or max(box[0].stop - box[0].start, box[1].stop - box[1].start) < 0.7 * long_px:
             continue
         sub = labels[box] == lab
-        pts = _row_ends(np.argwhere(sub))[:, ::-1].astype(np.float32)
+        pts = _outline_xy(sub)
         (_, _), (w, h), _ = cv2.minAreaRect(pts)
         if max(w, h) + 1 >= long_px and min(w, h) + 1 <= wide_px:
             out[box] |= sub
@@ -331,7 +331,7 @@ def _roof_holes(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> 
         if box is None or area[lab] > cfg.max_hole_area:
             continue
         sub = holes[box] == lab
-        pts = _row_ends(np.argwhere(sub))[:, ::-1].astype(np.float32)
+        pts = _outline_xy(sub)
         if len(pts) >= 3:
             (_, _), (w, h), _ = cv2.minAreaRect(pts)
             length, wide = (max(w, h) + 1) * res, (min(w, h) + 1) * res
@@ -352,7 +352,7 @@ def _hull_fill(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
         if box is None:
             continue
         sub = labels[box] == lab
-        pts = _row_ends(np.argwhere(sub))[:, ::-1].astype(np.int32)
+        pts = _outline_xy(sub, np.int32)
         if len(pts) < 3:
             continue
         (_, _), (w, h), _ = cv2.minAreaRect(pts.astype(np.float32))
@@ -393,7 +393,7 @@ def _long_thin(mask: np.ndarray, res: float, cfg: ClassicalSegmenterConfig) -> n
         if extent <= cfg.merge_max_length:
             continue
         sub = labels[box] == lab
-        pts = _row_ends(np.argwhere(sub))[:, ::-1].astype(np.float32)
+        pts = _outline_xy(sub)
         (_, _), (w, h), angle = cv2.minAreaRect(pts)
         if (max(w, h) + 1) * res > cfg.merge_max_length:
             length = int(round(cfg.merge_max_length / res))
@@ -557,12 +557,18 @@ def _pillars(bev: BEVImage, res: float, cfg: ClassicalSegmenterConfig) -> np.nda
             if (piece.sum() < _PILLAR_MIN_PIECE
                     or max(pbox[0].stop - pbox[0].start, pbox[1].stop - pbox[1].start) > limit):
                 continue
-            (_, _), (w, h), _ = cv2.minAreaRect(_row_ends(np.argwhere(piece))[:, ::-1].astype(np.float32))
+            (_, _), (w, h), _ = cv2.minAreaRect(_outline_xy(piece))
             if (min(w, h) + 1) * res >= _PILLAR_MIN_ACROSS:  # two faces, an L: not a stretch of a side
                 out[box][pbox] |= piece
     if out.any():
         out = cv2.dilate(out.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     return out
+
+
+def _outline_xy(mask: np.ndarray, dtype=np.float32) -> np.ndarray:
+    """(x, y) of the pixels of ``mask`` that hold its convex hull (:func:`_row_ends`): what
+    ``cv2.minAreaRect`` and ``cv2.convexHull`` are given."""
+    return _row_ends(np.argwhere(mask))[:, ::-1].astype(dtype)
 
 
 def _row_ends(rc: np.ndarray) -> np.ndarray:
