@@ -12,7 +12,7 @@ from zvec_core.instances import check, instance_stats, lift_and_filter
 from zvec_core.metrics import instance_scores
 from zvec_core.preprocess import Plane, preprocess
 from zvec_core.segment import get_segmenter
-from zvec_core.segment._classical import _row_ends
+from zvec_core.segment._classical import _row_ends, distance_to_background
 from zvec_core.segment._sam3 import Sam3Segmenter, _crop, merge_masks, tile_origins
 from zvec_core.synth import CLASSES, GarageConfig, make_garage
 
@@ -410,6 +410,24 @@ def test_the_ends_of_each_row_of_pixels_hold_their_hull():
         full, few = rc[:, ::-1].astype(np.float32), ends[:, ::-1].astype(np.float32)
         assert cv2.minAreaRect(full) == cv2.minAreaRect(few)
         assert np.array_equal(cv2.convexHull(full), cv2.convexHull(few))
+
+
+def test_the_distance_to_background_is_scipys_exact_transform():
+    # the watershed's markers read ties between distances: equal, not only close
+    from scipy import ndimage as ndi
+
+    rng = np.random.default_rng(3)
+    for k in range(150):
+        shape = (int(rng.integers(1, 90)), int(rng.integers(1, 90)))
+        mask = rng.random(shape) < rng.uniform(0.3, 1.0)
+        if k % 10 == 0:
+            mask[:] = True  # no background at all
+        if k % 10 == 1:  # one background pixel: distances up to the far corner
+            mask[:] = True
+            mask[int(rng.integers(shape[0])), int(rng.integers(shape[1]))] = False
+        got = distance_to_background(mask)
+        assert got.dtype == np.float64
+        assert np.array_equal(got, ndi.distance_transform_edt(mask))
 
 
 def test_the_pseudo_colour_is_made_when_first_read():

@@ -77,7 +77,7 @@ class ClassicalSegmenter:
         small[0] = True
         blobs[small[blobs]] = 0
         fg = blobs > 0
-        dist = ndi.distance_transform_edt(fg) * res
+        dist = distance_to_background(fg) * res
         peaks = peak_local_max(
             dist, min_distance=max(int(round(cfg.peak_min_distance / res)), 1),
             threshold_abs=cfg.peak_min_depth, labels=blobs, exclude_border=False,
@@ -94,6 +94,22 @@ class ClassicalSegmenter:
                 markers[p] = len(peaks) + 1 + k
         pieces = watershed(-dist, markers, mask=fg).astype(np.int32)
         return refine_labels(pieces, bev, cfg, pillars=pillars, elevated=elevated, walls=walls)
+
+
+def distance_to_background(mask: np.ndarray) -> np.ndarray:
+    """(H, W) float64: each pixel's Euclidean distance (pixels) to the nearest pixel outside
+    ``mask``, equal to ``scipy.ndimage.distance_transform_edt``'s, in a fifth of its time
+    here (~15 ms against 75 ms at 1105 × 1325 px). OpenCV's exact transform (``DIST_MASK_PRECISE``,
+    Felzenszwalb–Huttenlocher) finds the nearest background pixel, but its float32 distances
+    are a few ulps off and equal distances may differ: each is the square root of a whole
+    squared distance, so that is recovered (round(d²), exact while d < ~2000 px) and its root
+    taken in float64, as scipy does — the watershed's markers read ties. A mask without
+    background has no distance: scipy's own answer then."""
+    if mask.all() or max(mask.shape) > 2000:
+        return ndi.distance_transform_edt(mask)
+    d = cv2.distanceTransform(np.ascontiguousarray(mask, dtype=np.uint8), cv2.DIST_L2,
+                              cv2.DIST_MASK_PRECISE).astype(np.float64)
+    return np.sqrt(np.rint(d * d))
 
 
 def wall_pixels(elevated: np.ndarray, height: np.ndarray, res: float, cfg: ClassicalSegmenterConfig,
