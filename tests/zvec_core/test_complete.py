@@ -8,7 +8,8 @@ from scipy.spatial import cKDTree
 
 from zvec_core.complete import IdentityCompleter, get_completer
 from zvec_core.complete._body import thin
-from zvec_core.complete._prior import conform, crown_edge, end_face_plane, observed_spacing, symmetry_plane
+from zvec_core.complete._prior import (conform, crown_edge, end_face_plane, observed_spacing, side_panel_edge,
+                                      symmetry_plane, too_narrow)
 from zvec_core.config import CompleteConfig, PriorConfig, load_config
 from zvec_core.errors import ConfigError
 from zvec_core.metrics import chamfer_l1_genpc
@@ -108,6 +109,46 @@ def test_a_side_view_takes_its_width_from_the_end_faces():
             assert out.info["symmetry"] == ("end faces" if on else "fallback: width prior from the seen side")
             errors[on].append(abs(2 * out.info["half_width"] / width - 1))
     assert max(errors[True]) < 0.035 and np.mean(errors[True]) < 0.4 * np.mean(errors[False])
+
+
+def _halves(seeds=(1, 2, 3, 5, 13), views=("aisle", "orbit")):
+    """(canonical half of a vehicle cut at its centre plane, the plane's z, the half's outer side
+    −1 / +1, ground y) of first-generator views."""
+    for seed in seeds:
+        for view in views:
+            pv = make_partial_vehicle(seed, view=view, points=6000)
+            can, t = normalize(pv.points)
+            plane = float(t.forward(pv.center[None] + [0, 0, pv.height / 2])[0, 2])
+            side = float(np.sign(np.median(can[:, 2] - plane)))
+            yield can, can[(can[:, 2] - plane) * side > 0], plane, int(side), float(t.forward(pv.center[None])[0, 1])
+
+
+def test_a_mirror_image_narrower_than_any_vehicle_is_refused():
+    for whole, half, plane, _, _ in _halves():
+        assert not too_narrow(whole, plane)  # a whole vehicle about its own plane
+        assert too_narrow(half, (half[:, 2].min() + half[:, 2].max()) / 2)  # half of it about its middle
+    # a half whose flat roof mirrors onto itself about a plane inside it (the crown test off,
+    # which would take its plane at the cut): refused, the plane then from the width prior
+    whole, half, plane, _, ground = next(_halves(seeds=(13,), views=("aisle",)))
+    done = get_completer(CompleteConfig(prior=PriorConfig(crown_edge=False))).complete(half, ground=ground)
+    assert done.info["symmetry_refused"].startswith("mirror image narrower")
+    assert done.info["symmetry"] == "fallback: width prior from the seen side"
+    assert abs(done.info["z0"] - plane) < 0.06  # the mirror search's plane lay 0.079 off
+
+
+def test_the_width_prior_starts_from_the_side_panel_not_the_denser_edge(rng):
+    for _, half, _, outer, _ in _halves():
+        assert side_panel_edge(half) == outer
+        # the cut edge made the denser (its roof strip sampled over and over): still the panel
+        z = half[:, 2]
+        lo, hi = np.percentile(z, [0.5, 99.5])
+        cut_strip = half[(z > hi - 0.1 * (hi - lo)) if outer < 0 else (z < lo + 0.1 * (hi - lo))]
+        copies = int(np.ceil(len(half) / max(len(cut_strip), 1)))
+        dense = np.concatenate([half] + [cut_strip + rng.normal(0, 1e-3, cut_strip.shape) for _ in range(copies)])
+        near_lo = np.mean(dense[:, 2] < dense[:, 2].min() + 0.1 * np.ptp(dense[:, 2]))
+        near_hi = np.mean(dense[:, 2] > dense[:, 2].max() - 0.1 * np.ptp(dense[:, 2]))
+        assert (near_lo < near_hi) == (outer < 0)  # the denser edge is the cut ...
+        assert side_panel_edge(dense) == outer  # ... and the panel still wins
 
 
 def test_one_side_view_is_mirrored_to_the_far_side(side_view):

@@ -48,6 +48,10 @@ LENGTH_PER_WIDTH = 2.34
 # (Fiat 500 3.57 / 1.63 m, VW up! 3.60 / 1.64 m; only two-seaters such as the Smart
 # fortwo, 2.69 / 1.66 m, are shorter); the 20 real Waymo partials' observed extents 2.1–2.6
 MIN_LENGTH_PER_WIDTH = 2.0
+# longer than this for its width no vehicle is: a long-wheelbase van, the Mercedes Sprinter
+# 7.0 m long and 2.02 m wide (3.47; saloons 2.4–2.7, pickups 2.7–3.0, the Ford F-150
+# SuperCrew 6.19 / 2.03 m)
+MAX_LENGTH_PER_WIDTH = 3.5
 # the same proportion bound for a whole view, mirrors included (the body's width above has
 # none): no vehicle is wider for its length than the Smart fortwo, 2.69 m long and 1.66 m
 # wide, about 1.9 m across its mirrors (0.70)

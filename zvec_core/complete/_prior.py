@@ -9,12 +9,13 @@ adds points only where the surface was not observed:
    that has no counterpart, such as a side seen alone). A view that stops across the roof
    at the roof's full height, fallen off to a shoulder at its other edge, is the half beyond
    the centre line (:func:`crown_edge`): the plane is at that edge (a flat roof mirrors onto
-   itself about any plane within it, so the mirror search cannot tell). Without symmetric
-   evidence (residual above
+   itself about any plane within it, so the mirror search cannot tell). A mirror image
+   narrower than any vehicle of the view's length (:func:`too_narrow`) is no evidence: the
+   plane lay inside one half. Without symmetric evidence (residual above
    ``symmetry_max_residual`` plus half the observed spacing), a side seen alone takes the
    plane from its end faces where they were seen across (:func:`end_face_plane`); else
-   the plane starts half a typical width inward from the seen side and the body fit
-   places it.
+   the plane starts half a typical width inward from the side panel seen
+   (:func:`side_panel_edge`) and the body fit places it.
 2. **Parametric body** (:mod:`._body`): roof line, cross-section, width, ends and wheels
    fitted to the observation by robust least squares, with the ground plane when the
    pipeline knows it; an end never seen is extended to the length the far wheel gives
@@ -51,7 +52,7 @@ from scipy.spatial import cKDTree
 from ..config import PriorConfig
 from ..geometry import pca_normals
 from . import RULE_BODY, RULE_MIRROR, Completion
-from ._body import MAX_SPAN_PER_LENGTH, fit_body, thin, thin_index
+from ._body import MAX_LENGTH_PER_WIDTH, MAX_SPAN_PER_LENGTH, fit_body, thin, thin_index
 from ._clean import observed_spacing, off_surface
 
 # outer surface of a unit-length car in the canonical frame (sides, roof/hood, ends), ≈
@@ -103,13 +104,30 @@ def symmetry_plane(points: np.ndarray, *, quantile: float = 50.0, margin: float 
 
 def _width_prior_plane(points: np.ndarray) -> float:
     """Symmetry plane for a vehicle seen from one side: half a typical width (0.41 ×
-    length) inward from the denser side."""
+    length) inward from the side panel seen (:func:`side_panel_edge`)."""
     z = points[:, 2]
     lo, hi = z.min(), z.max()
     half = _HALF_WIDTH_PER_LENGTH * np.ptp(points[:, 0])
-    near_lo = np.mean(z < lo + 0.1 * (hi - lo + 1e-9))
-    near_hi = np.mean(z > hi - 0.1 * (hi - lo + 1e-9))
-    return float(lo + half) if near_lo >= near_hi else float(hi - half)
+    return float(lo + half) if side_panel_edge(points) < 0 else float(hi - half)
+
+
+def side_panel_edge(points: np.ndarray, *, strip: float = 0.1, bins: int = 50) -> int:
+    """Which edge across (−1: least z, +1: greatest) is a side of the vehicle: the edge
+    whose strip (``strip`` of the view's width) holds low returns (the lower half of the
+    height: doors, sills, tyres) along more of the length (``bins`` slices). A side panel
+    stands along the whole vehicle; the far edge of a side view, or the cut through the
+    middle of half a vehicle, has low returns only at the ends (bumpers). Ties go to the
+    edge with more points, as before."""
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    lo, hi = np.percentile(z, [0.5, 99.5])
+    w = max(hi - lo, 1e-9)
+    low = y < np.percentile(y, 0.5) + 0.5 * np.ptp(np.percentile(y, [0.5, 99.5]))
+    b = np.clip(((x - x.min()) / max(np.ptp(x), 1e-9) * bins).astype(int), 0, bins - 1)
+    near_lo, near_hi = z < lo + strip * w, z > hi - strip * w
+    cover = [len(np.unique(b[low & near])) for near in (near_lo, near_hi)]
+    if cover[0] != cover[1]:
+        return -1 if cover[0] > cover[1] else 1
+    return -1 if near_lo.sum() >= near_hi.sum() else 1
 
 
 # no vehicle is wider than 1.5 × its height (a low sports car: 1.9 m / 1.25 m; saloons
@@ -171,6 +189,17 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
         if tops[edge] >= peak - tol and tops[other] < tops[edge] - (tol if relaxed else 2 * tol):
             return float(z_edge)
     return None
+
+
+def too_narrow(points: np.ndarray, z0: float) -> bool:
+    """Whether the points and their mirror image about z = z₀ span less across than any
+    vehicle as long as the view (``_body.MAX_LENGTH_PER_WIDTH``): twice the 99.5th percentile
+    of the distances from the plane against the view's length. A view short of the vehicle's
+    length only reads wider for it, so a whole vehicle never fails; a plane found inside one
+    half of it (half a roof is flat, a side panel mirrors onto itself about its own middle)
+    does."""
+    across = 2.0 * float(np.percentile(np.abs(points[:, 2] - z0), 99.5))
+    return across * MAX_LENGTH_PER_WIDTH < float(np.ptp(points[:, 0]))
 
 
 def end_face_plane(points: np.ndarray, *, depth: float = 0.004, min_points: int = 20,
@@ -333,6 +362,11 @@ class PriorCompleter:
             z0, residual = symmetry_plane(fit)
         # the residual of a sparse observation is at least about half its spacing
         symmetric = residual <= cfg.symmetry_max_residual + 0.5 * observed
+        if symmetric and crown is None and too_narrow(fit, z0):
+            # a plane inside one half of the vehicle (its flat half roof, its side panel mirror
+            # onto themselves): the mirror image is narrower than any vehicle of the view's length
+            symmetric = False
+            info["symmetry_refused"] = "mirror image narrower than a vehicle of this length"
         # a clean mirror image (residual ≤ 0.5 % of the length) pins the plane; a rougher
         # one only guides the body, whose two sides then place it
         z0_weight = 5.0 * min(1.0, (0.005 / max(residual, 1e-9)) ** 2)
