@@ -136,6 +136,24 @@ def test_a_mirror_image_narrower_than_any_vehicle_is_refused():
     assert abs(done.info["z0"] - plane) < 0.06  # the mirror search's plane lay 0.079 off
 
 
+def test_a_roof_bar_does_not_hide_the_crown_of_half_a_vehicle(rng):
+    """Half a vehicle, cut at its centre plane, with a roof bar along the middle of its half
+    roof: the bar lifts one strip above the crown, which still stands at the cut."""
+    found = 0
+    for _, half, plane, outer, _ in _halves():
+        assert crown_edge(half) == pytest.approx(plane, abs=0.01)
+        z, y = half[:, 2], half[:, 1]
+        edge = np.percentile(z, 99.5 if outer > 0 else 0.5)
+        n = 300
+        bar = np.c_[rng.uniform(-0.3, 0.3, n), np.percentile(y, 99.5) + 0.05 + rng.normal(0, 0.002, n),
+                    plane + 0.45 * (edge - plane) + rng.normal(0, 0.003, n)]
+        at = crown_edge(np.r_[half, bar])
+        if at is not None:
+            assert at == pytest.approx(plane, abs=0.01)
+            found += 1
+    assert found >= 7  # (the roof's highest strip as its height: none of the ten)
+
+
 def test_the_width_prior_starts_from_the_side_panel_not_the_denser_edge(rng):
     for _, half, _, outer, _ in _halves():
         assert side_panel_edge(half) == outer
