@@ -154,6 +154,27 @@ def test_a_roof_bar_does_not_hide_the_crown_of_half_a_vehicle(rng):
     assert found >= 7  # (the roof's highest strip as its height: none of the ten)
 
 
+def test_half_a_vehicle_whose_far_shoulder_thins_out_takes_its_plane_at_the_crown():
+    """A hatchback of the tune split's low-scanner scene, its side nearer the aisle cut away at
+    the middle of its width: the scanner saw its far shoulder at a grazing angle (a handful of
+    returns at that edge), the view still stops at the crown, at the cut (the mirror search
+    took a plane 0.1 inside the half: recall 0.04 of the cut side within 1 % of the length)."""
+    from benchmarks.holes import cut
+    from zvec_core.config import NormalizeConfig
+    from zvec_core.synth._level import make_level
+    from zvec_core.synth.splits import split_scenes
+
+    scene = next(s for s in split_scenes("tune", 1, bays=8) if s.family == "low_scanner")
+    g = make_level(scene.config)
+    can, _ = normalize(g.cloud.xyz[g.label == 11])
+    can = can / np.ptp(can[:, 0])
+    removed = cut(can, "side", np.random.default_rng(0))
+    half, t = normalize(can[~removed], NormalizeConfig(input_frame="y_up"))
+    done = get_completer().complete(half)
+    assert done.info.get("symmetry") == "crown at the view's edge"
+    assert np.mean(cKDTree(t.inverse(done.points)).query(can[removed])[0] <= 0.01) > 0.7
+
+
 def test_the_width_prior_starts_from_the_side_panel_not_the_denser_edge(rng):
     for _, half, _, outer, _ in _halves():
         assert side_panel_edge(half) == outer

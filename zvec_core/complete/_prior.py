@@ -147,8 +147,10 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
     strip's roof is the 95th percentile of its heights, and only a strip of ``need`` points
     or more (and 0.2 % of the view's) has one: a 95th percentile of fewer is their highest
     stray, a sparse view has none, and an edge where the view thins out is no place where
-    it stopped. None unless both edges and four in five strips have a roof, one edge's is
-    within ``tol`` of the roof the strips reach (the 80th percentile of their roofs: a roof bar
+    it stopped. None unless the edge where it stopped and four in five strips have a roof (the
+    far edge may thin out, a shoulder seen at a grazing angle: its fall is read at the first
+    strip in from it with a roof; tune side cuts recall@1 % 0.874 → 0.905, judged after: report
+    0.760 → 0.789, the real scans unchanged), that edge's is within ``tol`` of the roof the strips reach (the 80th percentile of their roofs: a roof bar
     or box lifts a strip or two above the crown) and the other edge's lies below it by more than ``2 tol``
     — or by more than ``tol`` where twice the view's width is no wider than a vehicle of its
     height can be (``_MAX_SPAN_PER_HEIGHT``: such a view cannot be a whole width, so a smaller
@@ -182,15 +184,19 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
     bounds = np.searchsorted(b[inside][order], np.arange(nb + 1))
     count = np.diff(bounds)
     full = count >= need
-    if not (full[0] and full[-1]) or full.mean() < 0.8:
+    if not (full[0] or full[-1]) or full.mean() < 0.8:
         return None
     tops = np.array([np.percentile(ys[bounds[i]:bounds[i + 1]], 95) if full[i] else -np.inf for i in range(nb)])
     # the roof's height: the strips' 80th percentile, not their highest (a roof bar, a box or a
     # few strays lift a strip or two above the crown). On the tune split's side cuts recall@1 %
     # 0.822 -> 0.874; judged after: report 0.695 -> 0.760, the real scans 0.168 -> 0.193
     peak = float(np.percentile(tops[np.isfinite(tops)], 80))
-    for edge, other, z_edge in ((-1, 0, hi), (0, -1, lo)):
-        if tops[edge] >= peak - tol and tops[other] < tops[edge] - (tol if relaxed else 2 * tol):
+    roofed = np.flatnonzero(full)
+    for edge, z_edge in ((-1, hi), (0, lo)):
+        # the far edge may thin out (a shoulder seen at a grazing angle): its fall is read at
+        # the first strip in from it with a roof
+        other = roofed[0] if edge == -1 else roofed[-1]
+        if full[edge] and tops[edge] >= peak - tol and tops[other] < tops[edge] - (tol if relaxed else 2 * tol):
             return float(z_edge)
     return None
 
