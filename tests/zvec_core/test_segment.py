@@ -428,6 +428,9 @@ def test_the_distance_to_background_is_scipys_exact_transform():
         got = distance_to_background(mask)
         assert got.dtype == np.float64
         assert np.array_equal(got, ndi.distance_transform_edt(mask))
+    far = np.ones((3, 1500), bool)  # distances past 1000 px: scipy's own answer
+    far[:, 0] = False
+    assert np.array_equal(distance_to_background(far), ndi.distance_transform_edt(far))
 
 
 def test_the_pseudo_colour_is_made_when_first_read():

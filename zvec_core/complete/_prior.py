@@ -150,8 +150,9 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
     it stopped. None unless the edge where it stopped and four in five strips have a roof (the
     far edge may thin out, a shoulder seen at a grazing angle: its fall is read at the first
     strip in from it with a roof; tune side cuts recall@1 % 0.874 → 0.905, judged after: report
-    0.760 → 0.789, the real scans unchanged), that edge's is within ``tol`` of the roof the strips reach (the 80th percentile of their roofs: a roof bar
-    or box lifts a strip or two above the crown) and the other edge's lies below it by more than ``2 tol``
+    0.760 → 0.789, the real scans unchanged), that edge's is within ``tol`` of the roof the
+    strips reach (the 80th percentile of their roofs: a roof bar or box lifts a strip or two
+    above the crown) and the other edge's lies below it by more than ``2 tol``
     — or by more than ``tol`` where twice the view's width is no wider than a vehicle of its
     height can be (``_MAX_SPAN_PER_HEIGHT``: such a view cannot be a whole width, so a smaller
     fall to its far shoulder, a flat load bed or a boxy roof, is enough) — and None when twice

@@ -102,13 +102,16 @@ def distance_to_background(mask: np.ndarray) -> np.ndarray:
     here (~15 ms against 75 ms at 1105 × 1325 px). OpenCV's exact transform (``DIST_MASK_PRECISE``,
     Felzenszwalb–Huttenlocher) finds the nearest background pixel, but its float32 distances
     are a few ulps off and equal distances may differ: each is the square root of a whole
-    squared distance, so that is recovered (round(d²), exact while d < ~2000 px) and its root
-    taken in float64, as scipy does — the watershed's markers read ties. A mask without
-    background has no distance: scipy's own answer then."""
-    if mask.all() or max(mask.shape) > 2000:
+    squared distance, so that is recovered (round(d²): its error, ~4·10⁻⁷ d², stays under a half
+    while d < 1000 px; scipy's beyond) and its root taken in float64, as scipy does — the
+    watershed's markers read ties. A mask without background has no distance: scipy's own
+    answer then."""
+    if mask.all():
         return ndi.distance_transform_edt(mask)
     d = cv2.distanceTransform(np.ascontiguousarray(mask, dtype=np.uint8), cv2.DIST_L2,
                               cv2.DIST_MASK_PRECISE).astype(np.float64)
+    if d.max() >= 1000:
+        return ndi.distance_transform_edt(mask)
     return np.sqrt(np.rint(d * d))
 
 
