@@ -292,3 +292,23 @@ def test_uniform_resample_covers_the_cloud_everywhere(rng):
     assert 0.85 * 400 <= len(out) <= 400
     gap = cKDTree(out).query(plane)[0].max()
     assert gap < 3 / np.sqrt(400), gap  # every input point near a kept one (cells ~1/20 wide)
+
+
+def test_the_completion_gaps_benchmark_accounts_every_true_point_to_one_region_and_fate():
+    from benchmarks.gaps import REGIONS, decompose, regions
+
+    # one true point in each region of a 4 m × 2 m × 1.5 m vehicle (its own frame)
+    truth = np.array([[0.0, 0.0, 0.2], [0.0, 0.95, 0.2], [1.9, 0.0, 0.2], [1.9, 0.0, 1.0],
+                      [0.0, 0.0, 1.45], [0.0, 0.99, 1.0]])
+    size = (4.0, 2.0, 1.5)
+    assert [REGIONS[r] for r in regions(truth, *size)] == ["under", "low side", "low end", "end", "roof", "side"]
+    observed = truth[:2]  # the first two seen
+    generated = np.array([truth[2] + [0.03, 0.0, 0.0],  # the bumper rebuilt, 3 cm off
+                          [0.0, 0.0, 2.0]])  # and a point 55 cm above the roof
+    c = decompose(truth, observed, generated, lambda p: p, size)
+    assert c["seen"].tolist() == [1, 1, 0, 0, 0, 0]
+    assert c["rebuilt"].tolist() == [0, 0, 1, 0, 0, 0]
+    assert c["missed"].tolist() == [0, 0, 0, 1, 1, 1]
+    assert c["far"].tolist() == [0, 0, 0, 1, 1, 1]  # each missed one 0.55–0.8 m from any point
+    assert np.array_equal(c["seen"] + c["rebuilt"] + c["missed"], c["truth"])
+    assert c["generated"].tolist() == [0, 0, 1, 0, 1, 0] and c["good"].tolist() == [0, 0, 1, 0, 0, 0]
