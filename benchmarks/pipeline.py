@@ -67,17 +67,25 @@ class _StageMemory:
         self._thread.join()
 
 
+def garage(n: int):
+    """The synthetic garage of ``n`` points these runs scan (seed 11; the 36 m × 30 m,
+    30-vehicle level of 3 M points scaled in area with ``n``)."""
+    from zvec_core.synth import GarageConfig, make_garage
+
+    s = math.sqrt(n / 3_000_000)
+    return make_garage(GarageConfig(seed=11, size=(36.0 * s, 30.0 * s), cars=int(round(30 * s * s)),
+                                    points=n, surface_density=20))
+
+
 def _one(n: int, tmp: Path) -> dict:
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ["PREFECT_HOME"] = str(tmp / "prefect-home")
     from prefect import flow
 
     from flows.scan import scan_flow
-    from zvec_core.synth import GarageConfig, make_garage, save_scan
+    from zvec_core.synth import save_scan
 
-    s = math.sqrt(n / 3_000_000)
-    g = make_garage(GarageConfig(seed=11, size=(36.0 * s, 30.0 * s), cars=int(round(30 * s * s)),
-                                 points=n, surface_density=20))
+    g = garage(n)
     scan = save_scan(g, tmp / "scan.laz")["scan"]
     del g
 

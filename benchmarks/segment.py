@@ -106,11 +106,9 @@ def main() -> None:
 def stage_timing(repeats: int, n: int = 10_000_000) -> dict:
     """Best-of-``repeats`` seconds of rasterise, segment and filter (and their sum per run) on
     the preprocessed garage of ``n`` points that ``benchmarks.pipeline`` scans."""
-    import math
+    from .pipeline import garage
 
-    s = math.sqrt(n / 3_000_000)
-    g = make_garage(GarageConfig(seed=11, size=(36.0 * s, 30.0 * s), cars=int(round(30 * s * s)),
-                                 points=n, surface_density=20))
+    g = garage(n)
     cleaned, rec = preprocess(g.cloud)
     del g
     cfg = SegmentConfig()

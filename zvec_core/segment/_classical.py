@@ -104,10 +104,8 @@ def distance_to_background(mask: np.ndarray) -> np.ndarray:
     are a few ulps off and equal distances may differ: each is the square root of a whole
     squared distance, so that is recovered (round(d²): its error, ~4·10⁻⁷ d², stays under a half
     while d < 1000 px; scipy's beyond) and its root taken in float64, as scipy does — the
-    watershed's markers read ties. A mask without background has no distance: scipy's own
-    answer then."""
-    if mask.all():
-        return ndi.distance_transform_edt(mask)
+    watershed's markers read ties. (A mask without background reads ~1.8·10¹⁹ there: scipy's
+    own answer too.)"""
     d = cv2.distanceTransform(np.ascontiguousarray(mask, dtype=np.uint8), cv2.DIST_L2,
                               cv2.DIST_MASK_PRECISE).astype(np.float64)
     if d.max() >= 1000:
