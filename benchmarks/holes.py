@@ -8,11 +8,17 @@ and see how much of the cut the completion puts back.
 of 2 000 points or more of each family's first scene, 8 bays per row, scaled to unit length
 as the real partials are): ``tune`` to choose on, ``report`` to judge with the real scans.
 
-The real partials (Waymo, via GenPC; Y-up, largest side scaled to 1, the long axis along x
-or z) are the only benchmark with real car shapes and no generator behind it. From each
-scan, three cuts: one **end** (the last 25 % of the length along the long axis, the end
-with more points), a **ball** (radius 0.15 of the length around an observed point), one
-**side** (everything beyond the mid-plane across the width, the side with more points).
+The real partials (Waymo, via GenPC; Y-up, largest side scaled to 1) are the only benchmark
+with real car shapes and no generator behind it. Their long axis lies near x or z, but not
+on it: five of the 20 cars stand 6–11° off (the lines of their sills and roof edges in a
+top view; :func:`car_frame`). Each cut is made in the car's own frame — the heading of the
+*whole* scan, which the completer never sees (``--world-axes``: along x / z as before
+2026-12-24, which cut those five obliquely: a "side" that took one end's near side and
+the other end's far side) — and the cut scan is completed in the scan's own frame, so
+the completer finds its heading itself. From each scan, three cuts: one **end** (the last
+25 % of the length along the long axis, the end with more points), a **ball** (radius
+0.15 of the length around an observed point), one **side** (everything beyond the
+mid-plane across the width, the side with more points).
 Each backend completes what is left. Scored at τ = 1 % and 2 % of the length:
 
 - recall: share of the cut points within τ of the completion, against the same share for
@@ -41,6 +47,18 @@ def axes(points: np.ndarray) -> tuple[int, int]:
     ext = np.ptp(points, axis=0)
     long_ax = 0 if ext[0] >= ext[2] else 2
     return long_ax, 2 - long_ax
+
+
+def car_frame(points: np.ndarray) -> np.ndarray:
+    """A Y-up scan of a whole car turned about Y into the car's own frame (long axis along
+    x; also centred, which no cut depends on): the heading the canonical
+    normalisation finds — the direction along and across which the car's sides and end
+    faces project sharpest (:mod:`zvec_core.normalize`) — on the *whole* scan. It is the
+    scan's frame, not one the completer is given: it completes the cut scan as measured."""
+    from zvec_core.config import NormalizeConfig
+    from zvec_core.normalize import normalize
+
+    return normalize(points, NormalizeConfig(input_frame="y_up", scale=False))[0]
 
 
 def cut(points: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
@@ -95,9 +113,10 @@ def score(full: np.ndarray, removed: np.ndarray, completed: np.ndarray, generate
 
 
 def run(folder: Path = DATA, backends=("none", "prior"), seed: int = 0, limit: int | None = None,
-        configs: dict | None = None) -> dict:
+        configs: dict | None = None, world_axes: bool = False) -> dict:
     """{(cut, backend): {"recall@τ": [...], "precision@τ": [...]}} over the scans;
-    ``configs``: a ``CompleteConfig`` per backend where not the defaults."""
+    ``configs``: a ``CompleteConfig`` per backend where not the defaults; ``world_axes``:
+    cut along the scans' x / z axes instead of each car's own (:func:`car_frame`)."""
     from zvec_core.io import read_cloud
 
     files = sorted(Path(folder).glob("*.ply"))[:limit]
@@ -107,16 +126,19 @@ def run(folder: Path = DATA, backends=("none", "prior"), seed: int = 0, limit: i
     out: dict = {}
     for f in files:
         pts = read_cloud(f).world
-        _cut_and_score(pts, float(np.ptp(pts[:, axes(pts)[0]])), backends, rng, configs, out)
+        frame = pts if world_axes else car_frame(pts)
+        length = float(np.ptp(frame[:, axes(frame)[0]]))
+        _cut_and_score(pts, length, backends, rng, configs, out, frame=frame)
     return {"scans": len(files), "rows": out}
 
 
 def _cut_and_score(pts: np.ndarray, length: float, backends, rng, configs: dict | None, out: dict,
-                   min_kept: int = 0) -> None:
+                   min_kept: int = 0, frame: np.ndarray | None = None) -> None:
     """Each cut of one partial ``pts`` (of ``length``), completed by each backend and scored
-    into ``out`` (:func:`run`'s rows); a cut leaving fewer than ``min_kept`` points is skipped."""
+    into ``out`` (:func:`run`'s rows); a cut leaving fewer than ``min_kept`` points is skipped.
+    ``frame``: the same points in the frame to cut in (default ``pts``)."""
     for kind in CUTS:
-        removed = cut(pts, kind, rng)
+        removed = cut(pts if frame is None else frame, kind, rng)
         kept = pts[~removed]
         if len(kept) < min_kept:
             continue
@@ -169,13 +191,17 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=None, help="first N scans only")
     ap.add_argument("--split", choices=("tune", "report"), default=None,
                     help="the same cuts on this split's garage vehicles instead of the real scans")
+    ap.add_argument("--world-axes", action="store_true",
+                    help="cut the real scans along their x / z axes, not each car's own (as before 2026-12-24)")
     args = ap.parse_args()
     if args.split:
         res = run_garage(args.split)
         print(f"{res['scans']} garage vehicles of the {args.split} split, mean over vehicles; τ in % of the length\n")
     else:
-        res = run(args.data, limit=args.limit)
-        print(f"{res['scans']} real car scans ({args.data}), mean over scans; τ in % of the length\n")
+        res = run(args.data, limit=args.limit, world_axes=args.world_axes)
+        frame = "their x / z axes" if args.world_axes else "each car's own frame"
+        print(f"{res['scans']} real car scans ({args.data}), cut in {frame}, mean over scans; τ in % of the "
+              "length\n")
     print(table(res))
 
 

@@ -111,6 +111,31 @@ def test_the_splits_are_frozen_and_disjoint():
         split_scenes("holdout")
 
 
+def test_real_scans_are_cut_in_the_cars_own_frame():
+    """benchmarks/holes.py: a car standing 10° off its scan's axes (as five of the Waymo
+    partials do) is cut in its own frame: the side cut takes one side of its centre plane
+    and nothing of the other, where a cut along the scan's axes takes some of both."""
+    from benchmarks import holes
+
+    rng = np.random.default_rng(0)
+    n = 6000
+    # the surface of a box-shaped car, 1.0 long (x), 0.4 high (y), 0.4 wide (z): sides, roof, ends
+    u = rng.uniform(-0.5, 0.5, (n, 3)) * [1.0, 0.4, 0.4]
+    face = rng.integers(0, 5, n)
+    u[face == 0, 2], u[face == 1, 2], u[face == 2, 1] = -0.2, 0.2, 0.2
+    u[face == 3, 0], u[face == 4, 0] = -0.5, 0.5
+    t = np.radians(10.0)
+    turn = np.array([[np.cos(t), 0, np.sin(t)], [0, 1, 0], [-np.sin(t), 0, np.cos(t)]])  # about Y
+    pts = u @ turn.T
+    side = holes.cut(holes.car_frame(pts), "side", rng)
+    assert 0.4 < side.mean() < 0.6
+    assert np.all(u[side, 2] > -0.01) or np.all(u[side, 2] < 0.01)  # one side of the centre plane
+    oblique = holes.cut(pts, "side", rng)  # along the scan's own x / z
+    assert np.any(u[oblique, 2] > 0.05) and np.any(u[oblique, 2] < -0.05)
+    end = holes.cut(holes.car_frame(pts), "end", rng)
+    assert np.all(u[end, 0] > 0.24) or np.all(u[end, 0] < -0.24)
+
+
 def test_hole_cuts_and_scores_on_a_known_cloud():
     """benchmarks/holes.py: each cut takes what it says, and the scores are right at the
     extremes (a completion that is the uncut scan recalls everything)."""
