@@ -1,7 +1,7 @@
 """Real-scan hole filling: cut a known part from each real car scan, complete the rest,
 and see how much of the cut the completion puts back.
 
-    .venv/bin/python -m benchmarks.holes [--data ../shared/data/waymo_car]
+    .venv/bin/python -m benchmarks.holes [--data ../shared/data/waymo_car] [--per-scan] [--world-axes]
     .venv/bin/python -m benchmarks.holes --split tune|report
 
 ``--split``: the same cuts on the second generator's garage vehicles instead (every vehicle
@@ -81,9 +81,11 @@ def cut(points: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
     raise ValueError(kind)
 
 
-def complete_y_up(points: np.ndarray, backend: str, config=None) -> tuple[np.ndarray, np.ndarray]:
+def complete_y_up(points: np.ndarray, backend: str, config=None, info: dict | None = None,
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """(completed points, generated mask) in the scan's own frame; ``config``: the
-    ``CompleteConfig`` to use (default: the backend's defaults)."""
+    ``CompleteConfig`` to use (default: the backend's defaults); ``info``: filled with the
+    completer's own account (its symmetry plane's source, the ends seen, ...)."""
     from zvec_core.complete import get_completer
     from zvec_core.config import CompleteConfig, NormalizeConfig
     from zvec_core.normalize import normalize
@@ -91,6 +93,8 @@ def complete_y_up(points: np.ndarray, backend: str, config=None) -> tuple[np.nda
     impl = get_completer(config or CompleteConfig(backend=backend))
     can, t = normalize(points, NormalizeConfig(input_frame="y_up"))
     done = impl.complete(can)
+    if info is not None:
+        info.update(done.info)
     return t.inverse(done.points), done.generated
 
 
@@ -113,10 +117,11 @@ def score(full: np.ndarray, removed: np.ndarray, completed: np.ndarray, generate
 
 
 def run(folder: Path = DATA, backends=("none", "prior"), seed: int = 0, limit: int | None = None,
-        configs: dict | None = None, world_axes: bool = False) -> dict:
+        configs: dict | None = None, world_axes: bool = False, per_scan: list | None = None) -> dict:
     """{(cut, backend): {"recall@τ": [...], "precision@τ": [...]}} over the scans;
     ``configs``: a ``CompleteConfig`` per backend where not the defaults; ``world_axes``:
-    cut along the scans' x / z axes instead of each car's own (:func:`car_frame`)."""
+    cut along the scans' x / z axes instead of each car's own (:func:`car_frame`);
+    ``per_scan``: filled with one row per scan, cut and backend (:func:`per_scan_table`)."""
     from zvec_core.io import read_cloud
 
     files = sorted(Path(folder).glob("*.ply"))[:limit]
@@ -128,27 +133,37 @@ def run(folder: Path = DATA, backends=("none", "prior"), seed: int = 0, limit: i
         pts = read_cloud(f).world
         frame = pts if world_axes else car_frame(pts)
         length = float(np.ptp(frame[:, axes(frame)[0]]))
-        _cut_and_score(pts, length, backends, rng, configs, out, frame=frame)
+        _cut_and_score(pts, length, backends, rng, configs, out, frame=frame, per_scan=per_scan, name=f.stem)
     return {"scans": len(files), "rows": out}
 
 
 def _cut_and_score(pts: np.ndarray, length: float, backends, rng, configs: dict | None, out: dict,
-                   min_kept: int = 0, frame: np.ndarray | None = None) -> None:
+                   min_kept: int = 0, frame: np.ndarray | None = None, per_scan: list | None = None,
+                   name: str = "") -> None:
     """Each cut of one partial ``pts`` (of ``length``), completed by each backend and scored
     into ``out`` (:func:`run`'s rows); a cut leaving fewer than ``min_kept`` points is skipped.
-    ``frame``: the same points in the frame to cut in (default ``pts``)."""
+    ``frame``: the same points in the frame to cut in (default ``pts``); ``per_scan``: one
+    row per cut and completing backend appended (``name`` the scan's)."""
     for kind in CUTS:
         removed = cut(pts if frame is None else frame, kind, rng)
         kept = pts[~removed]
         if len(kept) < min_kept:
             continue
         for backend in backends:
-            done, gen = complete_y_up(kept, backend, (configs or {}).get(backend))
+            info: dict = {}
+            done, gen = complete_y_up(kept, backend, (configs or {}).get(backend), info=info)
             row = out.setdefault((kind, backend), {})
+            scores = {}
             for tau in TAUS:
                 r, p = score(pts, removed, done, gen, tau * length)
                 row.setdefault(f"recall@{tau:.0%}", []).append(r)
                 row.setdefault(f"precision@{tau:.0%}", []).append(p)
+                scores[tau] = (r, p)
+            if per_scan is not None and backend != "none":
+                per_scan.append({"scan": name, "cut": kind, "backend": backend, "kept": int(len(kept)),
+                                 "recall@1%": scores[0.01][0], "precision@1%": scores[0.01][1],
+                                 "symmetry": info.get("symmetry", "mirror search" if "z0" in info else "—"),
+                                 "ends_seen": info.get("ends_seen"), "length_from": info.get("length_from")})
 
 
 def run_garage(split: str, backends=("none", "prior"), seed: int = 0, configs: dict | None = None) -> dict:
@@ -173,6 +188,25 @@ def run_garage(split: str, backends=("none", "prior"), seed: int = 0, configs: d
     return {"scans": n, "rows": out}
 
 
+def per_scan_table(rows: list) -> str:
+    """One line per scan, cut and completing backend (:func:`run`'s ``per_scan``): what the completer
+    chose (its symmetry plane's source, the ends it saw, where the length of an unseen end
+    came from) beside the recall and precision at 1 %."""
+    def f(v):
+        return "—" if v is None or (isinstance(v, float) and np.isnan(v)) else round(v, 3) if isinstance(v, float) else v
+
+    def short(name):  # CAR_<segment>_<timestamp>_<object>: the timestamp's end and the object
+        parts = name.split("_")
+        return f"…{parts[-2][-6:]}_{parts[-1]}" if len(parts) >= 4 else name
+
+    return markdown_table(["scan", "cut", "backend", "points kept", "recall@1 %", "precision@1 %", "symmetry plane",
+                           "ends seen", "length from"],
+                          [[short(r["scan"]), r["cut"], r["backend"], r["kept"], f(r["recall@1%"]), f(r["precision@1%"]),
+                            r["symmetry"],
+                            "/".join("yes" if e else "no" for e in r["ends_seen"]) if r["ends_seen"] else "—",
+                            f(r["length_from"])] for r in rows])
+
+
 def table(result: dict) -> str:
     rows = []
     for (kind, backend), r in result["rows"].items():
@@ -191,6 +225,8 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=None, help="first N scans only")
     ap.add_argument("--split", choices=("tune", "report"), default=None,
                     help="the same cuts on this split's garage vehicles instead of the real scans")
+    ap.add_argument("--per-scan", action="store_true",
+                    help="also a line per real scan and cut: recall, precision and what the completer chose")
     ap.add_argument("--world-axes", action="store_true",
                     help="cut the real scans along their x / z axes, not each car's own (as before 2026-12-24)")
     args = ap.parse_args()
@@ -198,11 +234,14 @@ def main() -> None:
         res = run_garage(args.split)
         print(f"{res['scans']} garage vehicles of the {args.split} split, mean over vehicles; τ in % of the length\n")
     else:
-        res = run(args.data, limit=args.limit, world_axes=args.world_axes)
+        rows: list | None = [] if args.per_scan else None
+        res = run(args.data, limit=args.limit, world_axes=args.world_axes, per_scan=rows)
         frame = "their x / z axes" if args.world_axes else "each car's own frame"
         print(f"{res['scans']} real car scans ({args.data}), cut in {frame}, mean over scans; τ in % of the "
               "length\n")
     print(table(res))
+    if not args.split and args.per_scan:
+        print("\n" + per_scan_table(rows))
 
 
 if __name__ == "__main__":

@@ -136,6 +136,32 @@ def test_real_scans_are_cut_in_the_cars_own_frame():
     assert np.all(u[end, 0] > 0.24) or np.all(u[end, 0] < -0.24)
 
 
+def test_the_holes_benchmark_reports_each_real_scan(tmp_path):
+    """benchmarks/holes.py --per-scan: a line per scan and cut with what the completer chose,
+    whose recalls are the ones the summary averages."""
+    from benchmarks import holes
+    from zvec_core.cloud import PointCloud
+    from zvec_core.io import write_cloud
+
+    rng = np.random.default_rng(1)
+    for k in range(2):  # two box-shaped "cars" (Y-up, long x), as the Waymo partials are stored
+        u = rng.uniform(-0.5, 0.5, (1500, 3)) * [1.0, 0.4, 0.44]
+        u[:, 2] = np.where(rng.random(1500) < 0.5, -0.22, u[:, 2])  # one side panel and a roof
+        u[u[:, 2] > -0.22, 1] = 0.2
+        write_cloud(tmp_path / f"CAR_seg_{k}_obj{k}.ply", PointCloud(u))
+    rows: list = []
+    res = holes.run(tmp_path, backends=("none", "prior"), per_scan=rows)
+    assert res["scans"] == 2 and len(rows) == 2 * len(holes.CUTS)  # the completing backend only
+    assert {r["cut"] for r in rows} == set(holes.CUTS) and all(r["backend"] == "prior" for r in rows)
+    for kind in holes.CUTS:
+        mine = [r["recall@1%"] for r in rows if r["cut"] == kind]
+        assert mine == res["rows"][(kind, "prior")]["recall@1%"]
+    assert all(isinstance(r["symmetry"], str) and r["kept"] > 0 for r in rows)
+    text = holes.per_scan_table(rows)
+    assert text.count("\n") == len(rows) + 1  # a header, its rule and a line per row
+    assert "…0_obj0" in text and "…1_obj1" in text  # the timestamp's end and the object
+
+
 def test_hole_cuts_and_scores_on_a_known_cloud():
     """benchmarks/holes.py: each cut takes what it says, and the scores are right at the
     extremes (a completion that is the uncut scan recalls everything)."""
