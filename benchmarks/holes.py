@@ -166,9 +166,11 @@ def _cut_and_score(pts: np.ndarray, length: float, backends, rng, configs: dict 
                                  "ends_seen": info.get("ends_seen"), "length_from": info.get("length_from")})
 
 
-def run_garage(split: str, backends=("none", "prior"), seed: int = 0, configs: dict | None = None) -> dict:
+def run_garage(split: str, backends=("none", "prior"), seed: int = 0, configs: dict | None = None,
+               per_scan: list | None = None) -> dict:
     """:func:`run`'s cuts and scores on the garage vehicles of a split of the second
-    generator (see the module's text)."""
+    generator (see the module's text); ``per_scan`` as :func:`run`'s, a vehicle named by its
+    scene and id."""
     from zvec_core.normalize import normalize
     from zvec_core.synth._level import make_level
     from zvec_core.synth.splits import split_scenes
@@ -184,7 +186,8 @@ def run_garage(split: str, backends=("none", "prior"), seed: int = 0, configs: d
             pts, _ = normalize(g.cloud.xyz[g.label == v["id"]])
             pts = pts / np.ptp(pts[:, 0])  # unit length, Y-up, as the real partials
             n += 1
-            _cut_and_score(pts, 1.0, backends, rng, configs, out, min_kept=50)
+            _cut_and_score(pts, 1.0, backends, rng, configs, out, min_kept=50, per_scan=per_scan,
+                           name=f"{scene.name}/{v['id']}")
     return {"scans": n, "rows": out}
 
 
@@ -197,7 +200,7 @@ def per_scan_table(rows: list) -> str:
 
     def short(name):  # CAR_<segment>_<timestamp>_<object>: the timestamp's end and the object
         parts = name.split("_")
-        return f"…{parts[-2][-6:]}_{parts[-1]}" if len(parts) >= 4 else name
+        return f"…{parts[-2][-6:]}_{parts[-1]}" if name.startswith("CAR_") and len(parts) >= 4 else name
 
     return markdown_table(["scan", "cut", "backend", "points kept", "recall@1 %", "precision@1 %", "symmetry plane",
                            "ends seen", "length from"],
@@ -226,21 +229,21 @@ def main() -> None:
     ap.add_argument("--split", choices=("tune", "report"), default=None,
                     help="the same cuts on this split's garage vehicles instead of the real scans")
     ap.add_argument("--per-scan", action="store_true",
-                    help="also a line per real scan and cut: recall, precision and what the completer chose")
+                    help="also a line per scan (or garage vehicle) and cut: recall, precision and what the completer chose")
     ap.add_argument("--world-axes", action="store_true",
                     help="cut the real scans along their x / z axes, not each car's own (as before 2026-12-24)")
     args = ap.parse_args()
+    rows: list | None = [] if args.per_scan else None
     if args.split:
-        res = run_garage(args.split)
+        res = run_garage(args.split, per_scan=rows)
         print(f"{res['scans']} garage vehicles of the {args.split} split, mean over vehicles; τ in % of the length\n")
     else:
-        rows: list | None = [] if args.per_scan else None
         res = run(args.data, limit=args.limit, world_axes=args.world_axes, per_scan=rows)
         frame = "their x / z axes" if args.world_axes else "each car's own frame"
         print(f"{res['scans']} real car scans ({args.data}), cut in {frame}, mean over scans; τ in % of the "
               "length\n")
     print(table(res))
-    if not args.split and args.per_scan:
+    if args.per_scan:
         print("\n" + per_scan_table(rows))
 
 

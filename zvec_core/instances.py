@@ -538,12 +538,20 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
         return None
     counts = np.bincount(part, minlength=n + 1)
     main = int(np.argmax(counts[1:])) + 1
-    candidates = np.flatnonzero((counts <= _DETACH_MAX_SHARE * len(idx)) & (counts >= _DETACH_MIN_POINTS))
+    candidates = np.flatnonzero(counts >= _DETACH_MIN_POINTS)
     candidates = candidates[(candidates != main) & (candidates > 0)]
     if not len(candidates):
         return None  # (most vehicles: one part and a few strays)
     p = xyz.take(idx, axis=0)
     q = np.c_[p @ rot, ground.height(p)]
+    order, bounds = _grouped(part, n)
+    tops = {int(c): float(np.percentile(q[order[bounds[c]:bounds[c + 1]], 2], 99)) for c in candidates}
+    # a part lower than any vehicle may hold more than the share (a motorcycle as big in the
+    # scan as the end of the estate beside it); a taller one is a vehicle's own or a neighbour's
+    candidates = np.array([c for c in candidates
+                           if counts[c] <= _DETACH_MAX_SHARE * len(idx) or tops[int(c)] < config.h_min], int)
+    if not len(candidates):
+        return None
     ms = instance_stats(p[part == main], ground, config)
     ms.view = stats.view
     if check(ms, config) is not None:
@@ -552,7 +560,6 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     signed = (q[:, :2] - centre) @ axes.T
     local = np.abs(signed)
     outside = (local[:, 0] > ms.length / 2 + _DETACH_MARGIN) | (local[:, 1] > ms.width / 2 + _DETACH_MARGIN)
-    order, bounds = _grouped(part, n)
     drop = np.zeros(n + 1, bool)
     # along the vehicle and across it: a full view's footprint length lies along it, an end
     # view's across it (its width is the depth seen)
@@ -564,13 +571,16 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
                    and local[rows, along].min() <= half[along] + _DETACH_IN_LINE_GAP)
         sliver = (np.mean(local[rows, across] > half[across] + _DETACH_MARGIN) >= _DETACH_OUTSIDE
                   and np.ptp(signed[rows, across]) <= _DETACH_SLIVER)
-        top = np.percentile(q[rows, 2], 99)
+        top = tops[int(c)]
         lower = top <= ms.height - _DETACH_LOWER
         drop[c] = (np.mean(outside[rows]) >= _DETACH_OUTSIDE and not in_line and (lower or sliver)
                    and top < below)
     if not drop.any():
         return None
-    return _take_out(xyz, idx, drop[part], ground, stats, config)
+    # what goes is lower than any vehicle (stacked tyres, a motorcycle, a trolley beside an
+    # end): no vehicle's own, so what is left may be an end view of what looked whole with it
+    below_vehicles = all(tops[int(c)] < config.h_min for c in np.flatnonzero(drop))
+    return _take_out(xyz, idx, drop[part], ground, stats, config, may_become_end_view=below_vehicles)
 
 
 def _parts_3d(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray, config: FilterConfig,
@@ -653,13 +663,18 @@ def _stats_of_kept(xyz: np.ndarray, kept: np.ndarray, ground: Plane, config: Fil
 
 
 def _take_out(xyz: np.ndarray, idx: np.ndarray, out: np.ndarray, ground: Plane, stats: InstanceStats,
-              config: FilterConfig) -> tuple[np.ndarray, InstanceStats] | None:
+              config: FilterConfig, may_become_end_view: bool = False) -> tuple[np.ndarray, InstanceStats] | None:
     """(indices, stats) of an accepted instance without its points ``out`` (a mask over
     ``idx``), counted in ``detached``; None when the rest is no vehicle, or only an end view
-    of what the filter took for a whole one: it then stays as it was."""
+    of what the filter took for a whole one (unless ``may_become_end_view``: what goes is
+    no vehicle's; the rest is then an end view): it then stays as it was."""
     kept = idx[~out]
     st = _stats_of_kept(xyz, kept, ground, config, stats, detached=int(np.count_nonzero(out)))
-    if check(st, config) is not None or (st.view != "end" and is_end_view(st, config)):
+    if st.view != "end" and is_end_view(st, config):
+        if not may_become_end_view:
+            return None
+        st.view = "end"
+    if check(st, config) is not None:
         return None
     return kept, st
 

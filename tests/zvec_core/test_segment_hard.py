@@ -660,7 +660,11 @@ def _box(rng, n, lo, hi):
     ("trolley", True),  # 1.1 m tall, 0.3 m from the car's side: taken out
     ("tall", False),  # as tall as the car: a neighbour's part, the merge's business
     ("inside", False),  # apart from the car, lower, but under its footprint: the car's own (a tyre)
-    ("end face", False),  # without it, only an end view (1.2 m deep): the piece stays as it was
+    # the trolley beside a car's end face (2.1 m × 1.2 m): lower than any vehicle, so no vehicle's
+    # own — it goes, and what is left is the end view it is (before 2026-12-24 the piece stayed
+    # whole, "full", with the trolley: stacked tyres beside a van's end held 6–19 % of such
+    # pieces on the development sets)
+    ("end face", True),
     ("in pieces", False),  # a sparse car in three parts, its largest (the roof, 0.8 m) no vehicle alone
     # lower, beyond the car's end across a 0.3 m shadow gap, within its width: its own far end
     # (the first generator's demo garage: five cars lost theirs, 73–245 points, to the rule)
@@ -687,12 +691,29 @@ def test_only_lower_things_outside_a_vehicle_are_detached(rng, beside, taken):
     bev = rasterize(xyz, FLAT, resolution=0.05)
     both = bev.count > 0  # one mask over both, as a hull fill leaves them
     (inst,) = lift_and_filter(xyz, bev, [InstanceMask(both, 1.0, "test")], FLAT, FilterConfig())
-    assert inst.accepted and inst.stats.view == "full"
+    assert inst.accepted and inst.stats.view == ("end" if beside == "end face" else "full")
     n_thing = np.count_nonzero(inst.indices >= len(car))
     assert (n_thing == 0) == taken
     assert inst.stats.detached == (len(thing) if taken else 0)
     if taken:
-        assert inst.stats.width == pytest.approx(1.8, abs=0.05)
+        assert inst.stats.width == pytest.approx(1.2 if beside == "end face" else 1.8, abs=0.05)
+
+
+def test_a_motorcycle_as_big_in_the_scan_as_the_car_beside_it_is_taken_out(rng):
+    """One lifted mask: the 2.25 m × 1.8 m of an estate its aisle saw (1.5 m tall, 6 500
+    returns) and, a metre beyond its end and off to one side, a motorcycle (1.05 m tall) seen
+    as closely: 5 700 returns, 47 % of the piece. Their rectangle is a 5.5 m × 2 m "vehicle"
+    (a development set: an estate with a motorcycle, 46 % background, accepted whole). A part
+    lower than any vehicle now goes whatever its share (more than a quarter of a piece was
+    never taken out: a merged pair's second vehicle); fails without it."""
+    car = _box(rng, 6500, (1.2, 3.0, 0.1), (3.0, 5.25, 1.5))
+    moto = _box(rng, 5700, (0.2, 6.2, 0.2), (0.9, 7.9, 1.05))
+    xyz = np.concatenate([car, moto])
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+    (inst,) = lift_and_filter(xyz, bev, [InstanceMask(bev.count > 0, 1.0, "test")], FLAT,
+                              FilterConfig(ghost_voxel=0))
+    assert inst.accepted and inst.indices.max() < len(car) and len(inst.indices) == len(car)
+    assert inst.stats.detached == len(moto)
 
 
 @pytest.mark.parametrize("case", ["neighbour's sliver", "sides only"])
