@@ -2,11 +2,16 @@
 and see how much of the cut the completion puts back.
 
     .venv/bin/python -m benchmarks.holes [--data ../shared/data/waymo_car] [--per-scan] [--world-axes]
-    .venv/bin/python -m benchmarks.holes --split tune|report
+    .venv/bin/python -m benchmarks.holes --split tune|report [--per-scan] [--thin N]
 
 ``--split``: the same cuts on the second generator's garage vehicles instead (every vehicle
 of 2 000 points or more of each family's first scene, 8 bays per row, scaled to unit length
 as the real partials are): ``tune`` to choose on, ``report`` to judge with the real scans.
+``--thin N``: what each cut leaves is thinned to at most N points (at random, the same every
+run) before it is completed: the real halves hold 200–3 500 points, the garage vehicles'
+halves 1 000–30 000, and thinned to 400–800 a few of tune's show the real halves' failure (a
+mirror plane found inside the half, where no roof shows at the cut). ``--per-scan``: a line
+per scan (or vehicle) and cut.
 
 The real partials (Waymo, via GenPC; Y-up, largest side scaled to 1) are the only benchmark
 with real car shapes and no generator behind it. Their long axis lies near x or z, but not
@@ -117,11 +122,13 @@ def score(full: np.ndarray, removed: np.ndarray, completed: np.ndarray, generate
 
 
 def run(folder: Path = DATA, backends=("none", "prior"), seed: int = 0, limit: int | None = None,
-        configs: dict | None = None, world_axes: bool = False, per_scan: list | None = None) -> dict:
+        configs: dict | None = None, world_axes: bool = False, per_scan: list | None = None,
+        thin: int | None = None) -> dict:
     """{(cut, backend): {"recall@τ": [...], "precision@τ": [...]}} over the scans;
     ``configs``: a ``CompleteConfig`` per backend where not the defaults; ``world_axes``:
     cut along the scans' x / z axes instead of each car's own (:func:`car_frame`);
-    ``per_scan``: filled with one row per scan, cut and backend (:func:`per_scan_table`)."""
+    ``per_scan``: filled with one row per scan, cut and backend (:func:`per_scan_table`);
+    ``thin``: each cut scan thinned to at most this many points (:func:`_cut_and_score`)."""
     from zvec_core.io import read_cloud
 
     files = sorted(Path(folder).glob("*.ply"))[:limit]
@@ -133,22 +140,27 @@ def run(folder: Path = DATA, backends=("none", "prior"), seed: int = 0, limit: i
         pts = read_cloud(f).world
         frame = pts if world_axes else car_frame(pts)
         length = float(np.ptp(frame[:, axes(frame)[0]]))
-        _cut_and_score(pts, length, backends, rng, configs, out, frame=frame, per_scan=per_scan, name=f.stem)
+        _cut_and_score(pts, length, backends, rng, configs, out, frame=frame, per_scan=per_scan, name=f.stem,
+                       thin=thin)
     return {"scans": len(files), "rows": out}
 
 
 def _cut_and_score(pts: np.ndarray, length: float, backends, rng, configs: dict | None, out: dict,
                    min_kept: int = 0, frame: np.ndarray | None = None, per_scan: list | None = None,
-                   name: str = "") -> None:
+                   name: str = "", thin: int | None = None) -> None:
     """Each cut of one partial ``pts`` (of ``length``), completed by each backend and scored
     into ``out`` (:func:`run`'s rows); a cut leaving fewer than ``min_kept`` points is skipped.
     ``frame``: the same points in the frame to cut in (default ``pts``); ``per_scan``: one
-    row per cut and completing backend appended (``name`` the scan's)."""
+    row per cut and completing backend appended (``name`` the scan's); ``thin``: what is
+    left is thinned to at most this many points at random before it is completed (scored
+    against the whole scan as before)."""
     for kind in CUTS:
         removed = cut(pts if frame is None else frame, kind, rng)
         kept = pts[~removed]
         if len(kept) < min_kept:
             continue
+        if thin is not None and len(kept) > thin:
+            kept = kept[np.sort(np.random.default_rng(len(kept)).choice(len(kept), thin, replace=False))]
         for backend in backends:
             info: dict = {}
             done, gen = complete_y_up(kept, backend, (configs or {}).get(backend), info=info)
@@ -167,10 +179,10 @@ def _cut_and_score(pts: np.ndarray, length: float, backends, rng, configs: dict 
 
 
 def run_garage(split: str, backends=("none", "prior"), seed: int = 0, configs: dict | None = None,
-               per_scan: list | None = None) -> dict:
+               per_scan: list | None = None, thin: int | None = None) -> dict:
     """:func:`run`'s cuts and scores on the garage vehicles of a split of the second
-    generator (see the module's text); ``per_scan`` as :func:`run`'s, a vehicle named by its
-    scene and id."""
+    generator (see the module's text); ``per_scan`` and ``thin`` as :func:`run`'s, a vehicle
+    named by its scene and id."""
     from zvec_core.normalize import normalize
     from zvec_core.synth._level import make_level
     from zvec_core.synth.splits import split_scenes
@@ -187,7 +199,7 @@ def run_garage(split: str, backends=("none", "prior"), seed: int = 0, configs: d
             pts = pts / np.ptp(pts[:, 0])  # unit length, Y-up, as the real partials
             n += 1
             _cut_and_score(pts, 1.0, backends, rng, configs, out, min_kept=50, per_scan=per_scan,
-                           name=f"{scene.name}/{v['id']}")
+                           name=f"{scene.name}/{v['id']}", thin=thin)
     return {"scans": n, "rows": out}
 
 
@@ -230,15 +242,18 @@ def main() -> None:
                     help="the same cuts on this split's garage vehicles instead of the real scans")
     ap.add_argument("--per-scan", action="store_true",
                     help="also a line per scan (or garage vehicle) and cut: recall, precision and what the completer chose")
+    ap.add_argument("--thin", type=int, default=None, metavar="N",
+                    help="thin what each cut leaves to at most N points before completing it (a sparse view: "
+                         "the garage vehicles' halves at 400-800 points show the real halves' failures)")
     ap.add_argument("--world-axes", action="store_true",
                     help="cut the real scans along their x / z axes, not each car's own (as before 2026-12-24)")
     args = ap.parse_args()
     rows: list | None = [] if args.per_scan else None
     if args.split:
-        res = run_garage(args.split, per_scan=rows)
+        res = run_garage(args.split, per_scan=rows, thin=args.thin)
         print(f"{res['scans']} garage vehicles of the {args.split} split, mean over vehicles; τ in % of the length\n")
     else:
-        res = run(args.data, limit=args.limit, world_axes=args.world_axes, per_scan=rows)
+        res = run(args.data, limit=args.limit, world_axes=args.world_axes, per_scan=rows, thin=args.thin)
         frame = "their x / z axes" if args.world_axes else "each car's own frame"
         print(f"{res['scans']} real car scans ({args.data}), cut in {frame}, mean over scans; τ in % of the "
               "length\n")

@@ -157,6 +157,11 @@ def test_the_holes_benchmark_reports_each_real_scan(tmp_path):
         mine = [r["recall@1%"] for r in rows if r["cut"] == kind]
         assert mine == res["rows"][(kind, "prior")]["recall@1%"]
     assert all(isinstance(r["symmetry"], str) and r["kept"] > 0 for r in rows)
+    thinned: list = []  # --thin: what each cut leaves at most 300 points, the same every run
+    again = holes.run(tmp_path, backends=("prior",), per_scan=thinned, thin=300)
+    assert all(r["kept"] <= 300 for r in thinned) and any(r["kept"] < next(
+        q["kept"] for q in rows if q["scan"] == r["scan"] and q["cut"] == r["cut"]) for r in thinned)
+    np.testing.assert_equal(again["rows"], holes.run(tmp_path, backends=("prior",), thin=300)["rows"])
     text = holes.per_scan_table(rows)
     assert text.count("\n") == len(rows) + 1  # a header, its rule and a line per row
     assert "…0_obj0" in text and "…1_obj1" in text  # the timestamp's end and the object
