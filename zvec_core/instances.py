@@ -487,7 +487,8 @@ def _refuse_sparse_fragments(instances: list[Instance], share: float) -> None:
 
 # what :func:`_detach_lower_things` takes out of an accepted instance: a connected part (of
 # ``FilterConfig.detach_voxel`` voxels) of 50 points or more (a handful of strays is the
-# outlier pass's business) and at most a quarter of the instance's, at least half of it
+# outlier pass's business) and at most a quarter of the instance's (any share when its top
+# is under h_min: no vehicle, so neither the vehicle's own nor a merged second one), at least half of it
 # outside the footprint rectangle of the largest part (grown by 10 cm), its top (99th
 # percentile) 10 cm or more below that part's. On the development sets (``benchmarks.segdiag``
 # on the tune seeds, with the tight gaps, the four-row layout, a low scanner and their pairs):
@@ -531,8 +532,10 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     Such parts are taken out (they go back to the background) when the rest still passes
     the filter; a piece that is only vehicle-shaped with them stays whole, and so does one
     that would be only an end view without them (a piece the filter took for a whole
-    vehicle is not made an end view). ``below``: only parts whose top is lower than this go
-    (slivers included). ``cache``: :func:`_parts_3d`'s."""
+    vehicle is not made an end view) — unless all that goes is lower than ``h_min``: no
+    vehicle's, so the rest is the end view it is (with a top across it, as every end view).
+    A part lower than ``h_min`` goes whatever its share of the piece. ``below``: only parts
+    whose top is lower than this go (slivers included). ``cache``: :func:`_parts_3d`'s."""
     part, n = _parts_3d(xyz, idx, ground, rot, config, cache)
     if n < 2:
         return None
@@ -580,7 +583,11 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     # what goes is lower than any vehicle (stacked tyres, a motorcycle, a trolley beside an
     # end): no vehicle's own, so what is left may be an end view of what looked whole with it
     below_vehicles = all(tops[int(c)] < config.h_min for c in np.flatnonzero(drop))
-    return _take_out(xyz, idx, drop[part], ground, stats, config, may_become_end_view=below_vehicles)
+    out = _take_out(xyz, idx, drop[part], ground, stats, config, may_become_end_view=below_vehicles)
+    if out is not None and out[1].view == "end" and stats.view != "end" and _end_without_a_top(
+            xyz.take(out[0], axis=0), ground, rot, out[1], config) is not None:
+        return None  # an end view now, it needs what every end view needs: a top across it
+    return out
 
 
 def _parts_3d(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray, config: FilterConfig,
