@@ -548,7 +548,7 @@ def _detach_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: n
     p = xyz.take(idx, axis=0)
     q = np.c_[p @ rot, ground.height(p)]
     order, bounds = _grouped(part, n)
-    tops = {int(c): float(np.percentile(q[order[bounds[c]:bounds[c + 1]], 2], 99)) for c in candidates}
+    tops = dict(zip(candidates.tolist(), _part_tops(q[:, 2], order, bounds, candidates).tolist()))
     # a part lower than any vehicle may hold more than the share (a motorcycle as big in the
     # scan as the end of the estate beside it); a taller one is a vehicle's own or a neighbour's
     candidates = np.array([c for c in candidates
@@ -618,6 +618,12 @@ def _grouped(part: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return order, np.searchsorted(part[order], np.arange(n + 2))
 
 
+def _part_tops(heights: np.ndarray, order: np.ndarray, bounds: np.ndarray, parts) -> np.ndarray:
+    """The top (99th percentile of ``heights``, above ground) of each part in ``parts``,
+    grouped as :func:`_grouped` groups them."""
+    return np.array([np.percentile(heights[order[bounds[c]:bounds[c + 1]]], 99) for c in parts])
+
+
 # a piece whose only part reaching h_min is narrower than this, with lower things beside it,
 # is one side of a vehicle and clutter: on the 713 accepted instances of 60 development scenes
 # (the tune split's families at five other seeds, README "Segmentation") two pieces had one
@@ -645,7 +651,7 @@ def _sliver_beside_lower_things(xyz: np.ndarray, idx: np.ndarray, ground: Plane,
         return None
     h = ground.height(xyz.take(idx, axis=0) if points is None else points)
     order, bounds = _grouped(part, n)
-    tops = np.array([np.percentile(h[order[bounds[c]:bounds[c + 1]]], 99) for c in big])
+    tops = _part_tops(h, order, bounds, big)
     tall = big[tops >= config.h_min]
     if len(tall) != 1:
         return None
