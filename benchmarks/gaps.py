@@ -8,7 +8,9 @@ it (prior backend, the floor given). Its true surface is split into regions of t
 own frame (x along, y across, z up; L, W, H its length, width, height):
 
 * **under**: below 0.3 H, within 0.8 of the half-width, between the ends (|x| < 0.42 L): the
-  tyres' inner faces, arch liners, sills' undersides — no scanner in an aisle sees them;
+  tyres' inner faces, arch liners, sills' undersides — no scanner in an aisle sees them (until
+  2026-12-24 also the arches' roofs across the whole width, which the truth no longer holds:
+  :func:`zvec_core.synth._fleet.outer_surface`; this region fell from 0.093 to 0.039 of tune's truth);
 * **low side**: below 0.3 H, beyond 0.8 of the half-width (tyres, sills, lower doors);
 * **low end**: below 0.3 H at the ends (bumpers, valances);
 * **end**: the ends above 0.3 H; **roof**: above 0.85 H; **side**: the rest.

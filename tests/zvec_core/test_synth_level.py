@@ -40,6 +40,34 @@ def test_every_family_is_a_closed_outward_mesh_with_its_parts():
     assert fleet._bottom(spec, np.array([0.0]))[0] == pytest.approx(spec.clearance)
 
 
+def test_the_true_surface_leaves_out_the_underside_inward_of_the_tyres(level):
+    """The arches run across the body's whole width; their roofs slope, so the facing-down
+    test alone kept them in the truth, under the car, where the scanner does not see."""
+    spec = fleet.random_fleet_spec(np.random.default_rng(4), "estate")
+    body = fleet.body_mesh(spec)
+    under = fleet.underside(spec, body)
+    down = triangle_normals(body)[:, 2] < -0.9
+    assert (under & ~down).any()  # the arches' sloping roofs: all underside, not facing down
+    surf = fleet.outer_surface(spec, 400.0, np.random.default_rng(5))
+    over_arch = np.abs(surf[:, 0, None] - fleet.wheel_x(spec)[None]).min(axis=1) < spec.wheel_radius + 0.05
+    inward = np.abs(surf[:, 1]) < spec.width / 2 - fleet.TYRE_INSET - 0.01
+    low = surf[:, 2] < fleet._bottom(spec, surf[:, 0]) + 0.01
+    assert not np.any(over_arch & inward & low)
+    assert np.any(low & ~inward)  # the wheel wells beside the tyres stay
+    # what was left out is what the scanner does not see: of a level's vehicle returns,
+    # hardly any lie under the car inward of the tyres, between its ends and below the
+    # arches' tops (all the underside there: the floor pan faces down, away from a scanner)
+    under_car, total = 0, 0
+    for rec in level.vehicles:
+        r, t = np.asarray(rec["rotation"]), np.asarray(rec["translation"])
+        local = (level.cloud.xyz[level.label == rec["id"]] - t) @ r
+        under_car += int(np.count_nonzero((np.abs(local[:, 1]) < rec["width"] / 2 - fleet.TYRE_INSET - 0.05)
+                                          & (np.abs(local[:, 0]) < rec["length"] / 2 - 0.3)
+                                          & (local[:, 2] < 2 * rec["wheel_radius"])))
+        total += len(local)
+    assert total > 10_000 and under_car < 0.002 * total
+
+
 def test_sizes_span_city_cars_to_long_vans_and_pickups():
     rng = np.random.default_rng(1)
     big = [fleet.random_fleet_spec(rng, f, scale=(0.6, 1.0)) for f in ("van", "pickup") for _ in range(40)]

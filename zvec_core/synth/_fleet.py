@@ -34,6 +34,7 @@ FAMILIES = {
     "pickup": ((5.2, 5.9), (1.85, 2.05), (1.75, 1.95), "pickup"),
 }
 EXTRAS = ("mirrors", "roof_bars", "roof_box", "spare_wheel", "tow_bar", "door_rail")
+TYRE_INSET = 0.20  # the tyres' inner faces stand this far in from the body's side (m)
 
 
 @dataclass(frozen=True)
@@ -199,7 +200,7 @@ def parts(spec: FleetSpec, rng: np.random.Generator | None = None) -> list[tuple
     r, half = spec.wheel_radius, spec.width / 2
     for xw in wheel_x(spec):
         for side in (-1, 1):
-            y0 = side * (half - 0.20)
+            y0 = side * (half - TYRE_INSET)
             out.append((cylinder((xw, y0, r), (xw, side * (half - 0.01), r), r, segments=20), "tyre"))
     top = lambda x: float(silhouette(spec, np.array([x]))[0])  # noqa: E731
     f = spec.length / 2 - spec.nose * spec.length
@@ -250,9 +251,27 @@ def is_glass(spec: FleetSpec, points: np.ndarray) -> np.ndarray:
     return (zeta > 0.62) & (zeta < 0.95)
 
 
+def underside(spec: FleetSpec, body: Mesh) -> np.ndarray:
+    """Triangles of the body's underside (all three corners on its lower edge, the closing
+    side of every section): the floor pan and, over each axle, the arch, which
+    :func:`_bottom` cuts across the body's whole width."""
+    v = body.vertices
+    on_edge = v[:, 2] <= _bottom(spec, v[:, 0]) + 1e-9
+    return on_edge[body.triangles].all(axis=1)
+
+
 def outer_surface(spec: FleetSpec, density: float, rng: np.random.Generator) -> np.ndarray:
     """Samples of everything a sensor could see of the vehicle: all parts, less the faces
-    pointing straight down and what lies inside the closed body."""
+    pointing straight down, what lies inside the closed body, and the underside inward
+    of the tyres' inner faces.
+
+    The last: the body's arches run across its whole width (a tunnel from one wheel to the
+    other, :func:`_bottom`), and their sloping roofs pass the facing-down test; inward of
+    the tyres they lie under the car, where a scanner carried at 1.2–2.2 m never sees and a
+    real car has its floor pan (its wheel wells' liners reach in as far as the tyre). They
+    were 10 % of every vehicle's true surface before 2026-12-24, and no completion reached
+    them (``benchmarks.generalise``, label-cut completions' median F@5 cm: tune 0.735 with
+    them, 0.782 without; report 0.711, 0.754)."""
     import open3d as o3d
 
     pieces = parts(spec, rng)
@@ -263,8 +282,10 @@ def outer_surface(spec: FleetSpec, density: float, rng: np.random.Generator) -> 
     out = []
     for mesh, name in pieces:
         down = triangle_normals(mesh)[:, 2] < -0.9
-        pts, _ = sample_surface(mesh, density, rng, ~down)
-        if name != "body" and len(pts):
+        pts, tri = sample_surface(mesh, density, rng, ~down)
+        if name == "body" and len(pts):
+            pts = pts[~(underside(spec, mesh)[tri] & (np.abs(pts[:, 1]) < spec.width / 2 - TYRE_INSET))]
+        elif len(pts):
             occ = scene.compute_occupancy(o3d.core.Tensor(pts.astype(np.float32))).numpy()
             pts = pts[occ == 0]
         out.append(pts)
