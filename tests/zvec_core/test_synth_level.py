@@ -53,7 +53,7 @@ def test_the_true_surface_leaves_out_the_underside_inward_of_the_tyres(level):
     inward = np.abs(surf[:, 1]) < spec.width / 2 - fleet.TYRE_INSET - 0.01
     low = surf[:, 2] < fleet._bottom(spec, surf[:, 0]) + 0.01
     assert not np.any(over_arch & inward & low)
-    assert np.any(low & ~inward)  # the wheel wells beside the tyres stay
+    assert np.any(over_arch & low & ~inward)  # the wheel wells beside the tyres stay
     # what was left out is what the scanner does not see: of a level's vehicle returns,
     # hardly any lie under the car inward of the tyres, between its ends and below the
     # arches' tops (all the underside there: the floor pan faces down, away from a scanner)
