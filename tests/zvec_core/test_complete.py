@@ -480,6 +480,38 @@ def test_a_view_cut_off_at_one_end_is_extended_there(garage_vehicles):
     assert done_any >= 5
 
 
+def test_nothing_is_generated_past_an_end_the_view_fades_out_towards_when_asked(garage_vehicles):
+    """Past the last measured point at an end the view fades out towards (a garage vehicle's
+    end against the wall) the length is a guess: with ``extend_faded_ends=False`` nothing is
+    generated there. Extended there (the default), the scene's generated points lie farther
+    from the truth."""
+    from zvec_core.complete._body import ABRUPT, _from_end
+    from zvec_core.normalize import normalize
+
+    trusted = get_completer(CompleteConfig(prior=PriorConfig(extend_faded_ends=False)))
+    both = get_completer()
+    faded, good, total = 0, np.zeros(2), np.zeros(2)
+    for pts, truth in garage_vehicles:
+        can, t = normalize(pts)
+        ground = t.ground_height(pts, np.array([0.0, 0.0, 1.0]), 0.0)
+        x = can[:, 0]
+        for k, done in enumerate((trusted.complete(can, ground=ground), both.complete(can, ground=ground))):
+            gen = done.points[done.generated]
+            for end in (-1, 1):
+                if np.count_nonzero(_from_end(x, end) < 0.03) >= ABRUPT * len(x):
+                    continue  # stops abruptly there: may be extended
+                past = np.count_nonzero(end * (gen[:, 0] - (x.max() if end > 0 else x.min())) > 1e-9)
+                if k == 0:
+                    assert past == 0
+                else:
+                    faded += past > 0
+            near = cKDTree(truth).query(t.inverse(gen))[0] <= 0.05
+            good[k] += near.sum()
+            total[k] += len(gen)
+    assert faded >= 5  # the ends it applies to are there, and were extended before
+    assert good[0] / total[0] > good[1] / total[1] + 0.03
+
+
 def test_min_confidence_drops_only_the_less_trusted_points(side_view):
     from zvec_core.config import CompleteConfig, PriorConfig
 

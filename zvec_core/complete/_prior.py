@@ -52,7 +52,7 @@ from scipy.spatial import cKDTree
 from ..config import PriorConfig
 from ..geometry import pca_normals
 from . import RULE_BODY, RULE_MIRROR, Completion
-from ._body import MAX_LENGTH_PER_WIDTH, MAX_SPAN_PER_LENGTH, fit_body, thin, thin_index
+from ._body import ABRUPT, MAX_LENGTH_PER_WIDTH, MAX_SPAN_PER_LENGTH, _from_end, fit_body, thin, thin_index
 from ._clean import observed_spacing, off_surface
 
 # outer surface of a unit-length car in the canonical frame (sides, roof/hood, ends), ≈
@@ -200,6 +200,27 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
         if full[edge] and tops[edge] >= peak - tol and tops[other] < tops[edge] - (tol if relaxed else 2 * tol):
             return float(z_edge)
     return None
+
+
+def _not_beyond_faded_ends(generated: np.ndarray, observed: np.ndarray) -> np.ndarray:
+    """Mask of the generated points that lie within the measured extent along X, or beyond
+    it at an end where the view stops abruptly (``_body.ABRUPT`` of its points in the last
+    slice: cut off by an occluder, or a part cut away). Where a view fades out towards an
+    end, the end is close: past its last point the length is a guess. On the tune split's
+    garage vehicles (label-cut) the points generated past a faded end were 18 % of all
+    generated and 0.17–0.27 of them within 5 cm of the truth (a far wheel's length 0.17, the
+    width prior's 0.27); left out, F@5 cm 0.782 → 0.791 and generated P@5 cm 0.659 → 0.749
+    (medians), but CD-L1 0.56× → 0.60× (the end they missed by a median 0.2 m is now not
+    there) and, on the segmented vehicles, F@5 cm 0.737 → 0.719 — so an option
+    (``extend_faded_ends=False``), not the default. A cut-off end stops abruptly and is still
+    extended (the real scans' end cuts)."""
+    x = observed[:, 0]
+    keep = np.ones(len(generated), bool)
+    for end in (-1, 1):
+        if np.count_nonzero(_from_end(x, end) < 0.03) >= ABRUPT * len(x):
+            continue
+        keep &= (generated[:, 0] >= x.min()) if end < 0 else (generated[:, 0] <= x.max())
+    return keep
 
 
 def too_narrow(points: np.ndarray, z0: float) -> bool:
@@ -429,6 +450,10 @@ class PriorCompleter:
         gen = np.concatenate(generated) if generated else np.zeros((0, 3))
         rule = np.concatenate([np.full(len(g), r, np.uint8) for g, r in zip(generated, rules)]) \
             if generated else np.zeros(0, np.uint8)
+        if not cfg.extend_faded_ends and len(gen):
+            inside = _not_beyond_faded_ends(gen, p)
+            info["beyond_faded_ends"] = int(len(gen) - inside.sum())
+            gen, rule = gen[inside], rule[inside]
         keep = thin_index(gen, spacing)
         if len(keep) > cfg.max_points:
             keep = np.sort(np.random.default_rng(cfg.seed).choice(keep, cfg.max_points, replace=False))
