@@ -485,7 +485,7 @@ def test_nothing_is_generated_past_an_end_the_view_fades_out_towards_when_asked(
     end against the wall) the length is a guess: with ``extend_faded_ends=False`` nothing is
     generated there. Extended there (the default), the scene's generated points lie farther
     from the truth."""
-    from zvec_core.complete._body import ABRUPT, _from_end
+    from zvec_core.complete._body import _last_slice
     from zvec_core.normalize import normalize
 
     trusted = get_completer(CompleteConfig(prior=PriorConfig(extend_faded_ends=False)))
@@ -495,10 +495,11 @@ def test_nothing_is_generated_past_an_end_the_view_fades_out_towards_when_asked(
         can, t = normalize(pts)
         ground = t.ground_height(pts, np.array([0.0, 0.0, 1.0]), 0.0)
         x = can[:, 0]
+        abrupt = {end: _last_slice(can, end) > 0 for end in (-1, 1)}
         for k, done in enumerate((trusted.complete(can, ground=ground), both.complete(can, ground=ground))):
             gen = done.points[done.generated]
             for end in (-1, 1):
-                if np.count_nonzero(_from_end(x, end) < 0.03) >= ABRUPT * len(x):
+                if abrupt[end]:
                     continue  # stops abruptly there: may be extended
                 past = np.count_nonzero(end * (gen[:, 0] - (x.max() if end > 0 else x.min())) > 1e-9)
                 if k == 0:

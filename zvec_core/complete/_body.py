@@ -452,14 +452,21 @@ def face_fill(points: np.ndarray, sel: np.ndarray, ground: float, height: float)
 ABRUPT = 0.015
 
 
+def _last_slice(points: np.ndarray, end: int, depth: float = 0.03) -> int:
+    """Points in a view's last slice (``depth`` along X) at ``end``, when it stops abruptly
+    there (≥ ``ABRUPT`` of its points: a full section, cut off by an occluder or where a part
+    was cut away); 0 where it fades out towards that end."""
+    k = int(np.count_nonzero(_from_end(points[:, 0], end) < depth))
+    return k if k >= ABRUPT * len(points) else 0
+
+
 def _abrupt_share(points: np.ndarray, end: int, depth: float = 0.03) -> float:
     """Of an extension at two unseen ends, the share that goes to ``end``. A view cut off
     by an occluder (or where a part was cut away) stops in a full section, ≥ ``ABRUPT`` of
     its points in the last slice; a view that fades out towards an end it never saw holds
     few there. Ends that stop abruptly share the extension in proportion to their last
     slices' points; with none, or no difference, half each."""
-    n = {e: np.count_nonzero(_from_end(points[:, 0], e) < depth) for e in (-1, 1)}
-    n = {e: k if k >= ABRUPT * len(points) else 0 for e, k in n.items()}
+    n = {e: _last_slice(points, e, depth) for e in (-1, 1)}
     total = n[-1] + n[1]
     return 0.5 if total == 0 else n[end] / total
 

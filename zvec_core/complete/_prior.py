@@ -52,7 +52,7 @@ from scipy.spatial import cKDTree
 from ..config import PriorConfig
 from ..geometry import pca_normals
 from . import RULE_BODY, RULE_MIRROR, Completion
-from ._body import ABRUPT, MAX_LENGTH_PER_WIDTH, MAX_SPAN_PER_LENGTH, _from_end, fit_body, thin, thin_index
+from ._body import MAX_LENGTH_PER_WIDTH, MAX_SPAN_PER_LENGTH, _last_slice, fit_body, thin, thin_index
 from ._clean import observed_spacing, off_surface
 
 # outer surface of a unit-length car in the canonical frame (sides, roof/hood, ends), ≈
@@ -204,8 +204,8 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
 
 def _not_beyond_faded_ends(generated: np.ndarray, observed: np.ndarray) -> np.ndarray:
     """Mask of the generated points that lie within the measured extent along X, or beyond
-    it at an end where the view stops abruptly (``_body.ABRUPT`` of its points in the last
-    slice: cut off by an occluder, or a part cut away). Where a view fades out towards an
+    it at an end where the view stops abruptly (``_body._last_slice``: cut off by an occluder,
+    or a part cut away). Where a view fades out towards an
     end, the end is close: past its last point the length is a guess. On the tune split's
     garage vehicles (label-cut) the points generated past a faded end were 18 % of all
     generated and 0.17–0.27 of them within 5 cm of the truth (a far wheel's length 0.17, the
@@ -217,7 +217,7 @@ def _not_beyond_faded_ends(generated: np.ndarray, observed: np.ndarray) -> np.nd
     x = observed[:, 0]
     keep = np.ones(len(generated), bool)
     for end in (-1, 1):
-        if np.count_nonzero(_from_end(x, end) < 0.03) >= ABRUPT * len(x):
+        if _last_slice(observed, end):
             continue
         keep &= (generated[:, 0] >= x.min()) if end < 0 else (generated[:, 0] <= x.max())
     return keep
