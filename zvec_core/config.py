@@ -341,12 +341,12 @@ class PriorConfig(_Stage):
         "2026-12-17: generated P@5cm 0.66 -> 0.72 at the same F@5cm; cut ends recall@1% 0.14 -> 0.06, cut sides "
         "0.61 -> 0.53)",
     )
-    extend_faded_ends: bool = Field(
-        True, description="generate beyond the measured extent at an end the view fades out towards, where the "
-        "length is a guess (false: only where the view stops abruptly, as one cut off by an occluder does; "
-        "2026-12-24, generated P@5cm label-cut tune 0.659 -> 0.749, report 0.680 -> 0.735, F@5cm 0.782 -> 0.791, "
-        "0.754 -> 0.762, but CD-L1 0.56x -> 0.60x, 0.40x -> 0.43x and the segmented vehicles' F@5cm 0.737 -> "
-        "0.719, 0.569 -> 0.545: README, Completion)"
+    faded_end_reach: float = Field(
+        0.25, ge=0.0, description="past an end the view fades out towards, where the length is a guess, generate "
+        "only where the fitted body reaches at least this share of the view's length beyond its last point (an end "
+        "where the view stops abruptly, as one cut off by an occluder does, is always extended): a short guess past "
+        "a fade is mostly wrong, a long one says much of the vehicle is unseen; 0 extends every end, a large value "
+        "none (README, Completion)"
     )
     seed: int = Field(0, description="random seed (sampling)")
 

@@ -480,37 +480,46 @@ def test_a_view_cut_off_at_one_end_is_extended_there(garage_vehicles):
     assert done_any >= 5
 
 
-def test_nothing_is_generated_past_an_end_the_view_fades_out_towards_when_asked(garage_vehicles):
+def test_past_an_end_the_view_fades_out_towards_only_a_long_reach_is_generated(garage_vehicles):
     """Past the last measured point at an end the view fades out towards (a garage vehicle's
-    end against the wall) the length is a guess: with ``extend_faded_ends=False`` nothing is
-    generated there. Extended there (the default), the scene's generated points lie farther
-    from the truth."""
+    end against the wall) the length is a guess: by default (``faded_end_reach``) the body is
+    generated there only where it reaches at least that share of the view's length beyond
+    it, or within a small margin of it; with a reach no body attains, nothing past the
+    margin is. Extended at every end (reach 0), the
+    scene's generated points lie farther from the truth."""
     from zvec_core.complete._body import _last_slice
+    from zvec_core.complete._prior import FADED_END_MARGIN
     from zvec_core.normalize import normalize
 
-    trusted = get_completer(CompleteConfig(prior=PriorConfig(extend_faded_ends=False)))
-    both = get_completer()
-    faded, good, total = 0, np.zeros(2), np.zeros(2)
+    reach = PriorConfig().faded_end_reach
+    assert reach > 0
+    never, default, every = (get_completer(CompleteConfig(prior=PriorConfig(faded_end_reach=r)))
+                             for r in (99.0, reach, 0.0))
+    extended, short, good, total = np.zeros(3, int), 0, np.zeros(3), np.zeros(3)
     for pts, truth in garage_vehicles:
         can, t = normalize(pts)
         ground = t.ground_height(pts, np.array([0.0, 0.0, 1.0]), 0.0)
         x = can[:, 0]
         abrupt = {end: _last_slice(can, end) > 0 for end in (-1, 1)}
-        for k, done in enumerate((trusted.complete(can, ground=ground), both.complete(can, ground=ground))):
+        for k, completer in enumerate((never, default, every)):
+            done = completer.complete(can, ground=ground)
             gen = done.points[done.generated]
             for end in (-1, 1):
                 if abrupt[end]:
                     continue  # stops abruptly there: may be extended
-                past = np.count_nonzero(end * (gen[:, 0] - (x.max() if end > 0 else x.min())) > 1e-9)
-                if k == 0:
-                    assert past == 0
-                else:
-                    faded += past > 0
+                beyond = end * (gen[:, 0] - (x.max() if end > 0 else x.min()))
+                if (beyond > FADED_END_MARGIN * np.ptp(x) + 1e-9).any():
+                    extended[k] += 1
+                    # what is generated past a faded end reaches far past it (the spacing's slack)
+                    assert k == 2 or beyond.max() >= reach * np.ptp(x) - 0.03, (k, beyond.max())
+                    short += k == 2 and beyond.max() < reach * np.ptp(x)
             near = cKDTree(truth).query(t.inverse(gen))[0] <= 0.05
             good[k] += near.sum()
             total[k] += len(gen)
-    assert faded >= 5  # the ends it applies to are there, and were extended before
-    assert good[0] / total[0] > good[1] / total[1] + 0.03
+    assert extended[0] == 0
+    assert short >= 5 and extended[2] > extended[1]  # the ends it applies to are there, and were extended
+    precision = good / total
+    assert precision[1] > precision[2] + 0.02 and precision[0] > precision[2] + 0.03, precision
 
 
 def test_min_confidence_drops_only_the_less_trusted_points(side_view):

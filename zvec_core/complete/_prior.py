@@ -202,24 +202,41 @@ def crown_edge(points: np.ndarray, *, tol: float = 0.03, need: int = 10) -> floa
     return None
 
 
-def _not_beyond_faded_ends(generated: np.ndarray, observed: np.ndarray) -> np.ndarray:
-    """Mask of the generated points that lie within the measured extent along X, or beyond
-    it at an end where the view stops abruptly (``_body._last_slice``: cut off by an occluder,
-    or a part cut away). Where a view fades out towards an
-    end, the end is close: past its last point the length is a guess. On the tune split's
-    garage vehicles (label-cut) the points generated past a faded end were 18 % of all
-    generated and 0.17–0.27 of them within 5 cm of the truth (a far wheel's length 0.17, the
-    width prior's 0.27); left out, F@5 cm 0.782 → 0.791 and generated P@5 cm 0.659 → 0.749
-    (medians), but CD-L1 0.56× → 0.60× (the end they missed by a median 0.2 m is now not
-    there) and, on the segmented vehicles, F@5 cm 0.737 → 0.719 — so an option
-    (``extend_faded_ends=False``), not the default. A cut-off end stops abruptly and is still
-    extended (the real scans' end cuts)."""
+# Past a faded end whose reach is short, the first 1.5 % of the view's length is still
+# generated: the last returns before an end come at a grazing angle, and the body goes on a
+# little past them (tune, label-cut, 2026-12-25: the points generated there 0.47 within
+# 5 cm, farther 0.30 → 0.03; at reach 0.25, with the margin 0 / 0.015 / 0.03: F@5 cm 0.791 /
+# 0.794 / 0.794, generated P@5 cm 0.734 / 0.722 / 0.716, CD-L1 0.60× / 0.58× / 0.57×;
+# segmented F 0.734 / 0.735 / 0.735).
+FADED_END_MARGIN = 0.015
+
+
+def _not_beyond_faded_ends(generated: np.ndarray, observed: np.ndarray, reach: float) -> np.ndarray:
+    """Mask of the generated points that lie within the measured extent along X, or beyond it
+    at an end where the view stops abruptly (``_body._last_slice``: cut off by an occluder,
+    or a part cut away), or beyond a faded end where they reach at least ``reach`` × the
+    view's length past its last point, or within ``FADED_END_MARGIN`` of it. Where a view
+    fades out towards an end, the end is close or far: a short extension past a fade is a
+    guess at where the end is (on the tune split's garage vehicles, label-cut, the points
+    generated past a faded end were 18 % of all generated, 0.2–0.3 of them within 5 cm of
+    the truth, at any reach); a long one says much of the vehicle is unseen — segmented
+    vehicles whose sparse far part preprocessing or the segmenter left off, where the truth
+    goes on a median 0.35 L past a faded end (label-cut: 0.06 L) and the extension is most
+    of the vehicle's recall. Reach chosen on tune (2026-12-25; 0 / 0.1 / 0.15 / 0.25 /
+    never): label-cut F@5 cm 0.782 / 0.787 / 0.789 / 0.791 / 0.791, generated P@5 cm 0.659 /
+    0.713 / 0.718 / 0.734 / 0.749, CD-L1 0.56× / 0.60× / 0.60× / 0.60× / 0.60× (a Chamfer
+    counts an end left out as much as a wrong one); segmented F 0.737 / 0.735 / 0.735 /
+    0.734 / 0.719 (means 0.687 / 0.690 / 0.692 / 0.693 / 0.693), generated P 0.595 / 0.638 /
+    0.642 / 0.672 / 0.696."""
     x = observed[:, 0]
     keep = np.ones(len(generated), bool)
     for end in (-1, 1):
         if _last_slice(observed, end):
             continue
-        keep &= (generated[:, 0] >= x.min()) if end < 0 else (generated[:, 0] <= x.max())
+        beyond = end * (generated[:, 0] - (x.max() if end > 0 else x.min()))
+        past = beyond > 0
+        if past.any() and beyond[past].max() < reach * np.ptp(x):
+            keep &= ~(beyond > FADED_END_MARGIN * np.ptp(x))
     return keep
 
 
@@ -450,8 +467,8 @@ class PriorCompleter:
         gen = np.concatenate(generated) if generated else np.zeros((0, 3))
         rule = np.concatenate([np.full(len(g), r, np.uint8) for g, r in zip(generated, rules)]) \
             if generated else np.zeros(0, np.uint8)
-        if not cfg.extend_faded_ends and len(gen):
-            inside = _not_beyond_faded_ends(gen, p)
+        if len(gen):
+            inside = _not_beyond_faded_ends(gen, p, cfg.faded_end_reach)
             info["beyond_faded_ends"] = int(len(gen) - inside.sum())
             gen, rule = gen[inside], rule[inside]
         keep = thin_index(gen, spacing)
