@@ -346,7 +346,8 @@ class PriorConfig(_Stage):
         "only where the fitted body reaches at least this share of the view's length beyond its last point (an end "
         "where the view stops abruptly, as one cut off by an occluder does, is always extended): a short guess past "
         "a fade is mostly wrong, a long one says much of the vehicle is unseen; 0 extends every end, a large value "
-        "none (README, Completion)"
+        "none past its first 1.5 % of the length (2026-12-25, 0.25 against 0: generated P@5cm label-cut report "
+        "0.680 -> 0.731, F@5cm 0.754 -> 0.763, CD-L1 0.40x -> 0.42x; README, Completion)"
     )
     seed: int = Field(0, description="random seed (sampling)")
 

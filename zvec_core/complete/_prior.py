@@ -222,8 +222,8 @@ def _not_beyond_faded_ends(generated: np.ndarray, observed: np.ndarray, reach: f
     the truth, at any reach); a long one says much of the vehicle is unseen — segmented
     vehicles whose sparse far part preprocessing or the segmenter left off, where the truth
     goes on a median 0.35 L past a faded end (label-cut: 0.06 L) and the extension is most
-    of the vehicle's recall. Reach chosen on tune (2026-12-25; 0 / 0.1 / 0.15 / 0.25 /
-    never): label-cut F@5 cm 0.782 / 0.787 / 0.789 / 0.791 / 0.791, generated P@5 cm 0.659 /
+    of the vehicle's recall. Reach chosen on tune (2026-12-25, no margin; 0 / 0.1 / 0.15 /
+    0.25 / never): label-cut F@5 cm 0.782 / 0.787 / 0.789 / 0.791 / 0.791, generated P@5 cm 0.659 /
     0.713 / 0.718 / 0.734 / 0.749, CD-L1 0.56× / 0.60× / 0.60× / 0.60× / 0.60× (a Chamfer
     counts an end left out as much as a wrong one); segmented F 0.737 / 0.735 / 0.735 /
     0.734 / 0.719 (means 0.687 / 0.690 / 0.692 / 0.693 / 0.693), generated P 0.595 / 0.638 /
