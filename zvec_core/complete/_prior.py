@@ -234,8 +234,7 @@ def _not_beyond_faded_ends(generated: np.ndarray, observed: np.ndarray, reach: f
         if _last_slice(observed, end):
             continue
         beyond = end * (generated[:, 0] - (x.max() if end > 0 else x.min()))
-        past = beyond > 0
-        if past.any() and beyond[past].max() < reach * np.ptp(x):
+        if len(beyond) and 0 < beyond.max() < reach * np.ptp(x):
             keep &= ~(beyond > FADED_END_MARGIN * np.ptp(x))
     return keep
 
