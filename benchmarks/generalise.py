@@ -37,7 +37,7 @@ from zvec_core.instances import lift_and_filter
 from zvec_core.metrics import chamfer_l1_genpc, fscore, instance_scores
 from zvec_core.normalize import normalize
 from zvec_core.robustness import kl_noise_floor, robustness
-from zvec_core.preprocess import preprocess
+from zvec_core.preprocess import above_band, preprocess
 from zvec_core.segment import get_segmenter
 from zvec_core.synth._level import make_level
 from zvec_core.synth.splits import split_scenes
@@ -53,11 +53,13 @@ def segment_scene(g, keep: bool = False):
     accepted instances, their scan rows and the ground plane."""
     cfg = SegmentConfig()
     cleaned, rec = preprocess(g.cloud)
+    above = above_band(g.cloud, rec)
     bev = rasterize(cleaned.xyz, rec.ground, resolution=cfg.resolution)
-    inst = [i for i in lift_and_filter(cleaned.xyz, bev, get_segmenter(cfg).segment(bev), rec.ground, FilterConfig())
-            if i.accepted]
-    rows = [cleaned.index[i.indices] for i in inst]
-    scores = instance_scores(rows, g.label, domain=cleaned.index)
+    inst = [i for i in lift_and_filter(cleaned.xyz, bev, get_segmenter(cfg).segment(bev), rec.ground, FilterConfig(),
+                                       above=g.cloud.xyz[above], above_top=rec.roof_top) if i.accepted]
+    segmented = np.concatenate([cleaned.index, above])  # (the rows the instances' indices are into)
+    rows = [segmented[i.indices] for i in inst]
+    scores = instance_scores(rows, g.label, domain=segmented)
     # the issue's two bounds on accepted instances: none narrower than 1.3 m (across: an
     # end view's footprint length), none with more than 5 % background
     scores["narrow"] = sum((i.stats.length if i.stats.view == "end" else i.stats.width) < 1.3 for i in inst)

@@ -10,8 +10,9 @@ are ramps (3 % slope, no ceiling on seed 3), seed 4 is tilted 3°. Scored over t
 that reached segmentation (after preprocessing), IoU ≥ 0.5 matches. Also times the
 rasteriser on a 10 M-point cloud (target ≤ 2 s).
 
-``--stage``: only the segment stage's timed part (BEV + segmenter + filter, as
-``tasks.stages.segment_scan`` times it) on ``benchmarks.pipeline``'s 10 M-point garage
+``--stage``: only the segment stage's timed part (BEV + segmenter + filter with the roofs
+above the band, as ``tasks.stages.segment_scan`` times it; the filter without them
+alternated beside it) on ``benchmarks.pipeline``'s 10 M-point garage
 (seed 11, preprocessed), best of ``--repeats`` against issue 15's 2 s per 10 M points. The
 machine's speed drifts by ±25 % within an hour: compare code by alternating runs.
 """
@@ -27,7 +28,7 @@ from zvec_core.bev import rasterize
 from zvec_core.config import FilterConfig, SegmentConfig, load_config
 from zvec_core.instances import lift_and_filter
 from zvec_core.metrics import instance_scores
-from zvec_core.preprocess import Plane, preprocess
+from zvec_core.preprocess import Plane, above_band, preprocess
 from zvec_core.segment import get_segmenter
 from zvec_core.synth import GarageConfig, make_garage
 
@@ -69,13 +70,16 @@ def main() -> None:
         opts = SCENES.get(seed % len(SCENES), {})
         g = make_garage(GarageConfig(seed=seed, surface_density=20, **opts))
         cleaned, rec = preprocess(g.cloud)
+        above = above_band(g.cloud, rec)
         t0 = time.perf_counter()
         bev = rasterize(cleaned.xyz, rec.ground, resolution=seg_cfg.resolution)
         masks = segmenter.segment(bev)
-        inst = lift_and_filter(cleaned.xyz, bev, masks, rec.ground, filt_cfg)
+        inst = lift_and_filter(cleaned.xyz, bev, masks, rec.ground, filt_cfg, above=g.cloud.xyz[above],
+                               above_top=rec.roof_top)
         seconds = time.perf_counter() - t0
-        accepted = [cleaned.index[i.indices] for i in inst if i.accepted]
-        s = instance_scores(accepted, g.label, domain=cleaned.index)
+        segmented = np.concatenate([cleaned.index, above])  # (the rows the instances' indices are into)
+        accepted = [segmented[i.indices] for i in inst if i.accepted]
+        s = instance_scores(accepted, g.label, domain=segmented)
         totals.append(s)
         desc = ", ".join(f"{k}={v}" for k, v in opts.items()) or "flat"
         rows.append([seed, desc, len(g.cloud), s["n_truth"], s["n_predicted"], s["tp"],
@@ -110,6 +114,7 @@ def stage_timing(repeats: int, n: int = 10_000_000) -> dict:
 
     g = garage(n)
     cleaned, rec = preprocess(g.cloud)
+    above = g.cloud.xyz[above_band(g.cloud, rec)]
     del g
     cfg = SegmentConfig()
     segmenter = get_segmenter(cfg)
@@ -120,13 +125,18 @@ def stage_timing(repeats: int, n: int = 10_000_000) -> dict:
         t1 = time.perf_counter()
         masks = segmenter.segment(bev)
         t2 = time.perf_counter()
-        inst = lift_and_filter(cleaned.xyz, bev, masks, rec.ground, FilterConfig())
+        inst = lift_and_filter(cleaned.xyz, bev, masks, rec.ground, FilterConfig(), above=above,
+                               above_top=rec.roof_top)
         t3 = time.perf_counter()
-        runs.append((t1 - t0, t2 - t1, t3 - t2, t3 - t0))
+        lift_and_filter(cleaned.xyz, bev, masks, rec.ground, FilterConfig())  # (the roofs' cost: without)
+        t4 = time.perf_counter()
+        runs.append((t1 - t0, t2 - t1, t3 - t2, t3 - t0, t4 - t3))
     best = np.min(np.array(runs), axis=0)
     print(f"segment stage on {len(cleaned):,} preprocessed points of a {n / 1e6:g} M-point garage "
-          f"({sum(i.accepted for i in inst)} accepted of {len(inst)} instances): best of {repeats} — "
-          f"rasterise {best[0]:.2f} s, segment {best[1]:.2f} s, filter {best[2]:.2f} s; "
+          f"and {len(above):,} above the band ({sum(i.accepted for i in inst)} accepted of {len(inst)} "
+          f"instances): best of {repeats} — "
+          f"rasterise {best[0]:.2f} s, segment {best[1]:.2f} s, filter {best[2]:.2f} s "
+          f"({best[4]:.2f} s without the roofs above the band, alternated); "
           f"total {best[3]:.2f} s (target 2 s, ratio {best[3] / 2:.2f}; all: "
           f"{', '.join(f'{r[3]:.2f}' for r in runs)})")
     return {"rasterise": best[0], "segment": best[1], "filter": best[2], "total": best[3]}

@@ -183,7 +183,9 @@ def _write_vehicle(store: ArtifactStore, out_p: Path, scan: PointCloud, inst: di
                    v: dict | None) -> tuple[dict, RestoredInstance | None]:
     """One instance's files, picture and manifest entry; its restored points when completed."""
     doc = {"id": inst["id"], "status": inst["status"], "reason": inst["reason"],
-           "n_points": inst["stats"]["n_points"], "score": inst["score"],
+           # its measured points: the band's (stats.n_points, what the filter judged) and its
+           # roof above the band (stats.roof) — partial.ply's
+           "n_points": inst["stats"]["n_points"] + inst["stats"].get("roof", 0), "score": inst["score"],
            # how well the instance fits a vehicle (zvec_core.instances.vehicle_confidence)
            "confidence": inst.get("confidence"), "stats": inst["stats"],
            "files": {}, "transform": None, "metrics": {}, "cache": None}

@@ -157,8 +157,11 @@ def preprocess_scan(store_url: str, key: str, scan_key: str, config: dict) -> st
     scan = store.get_cloud(scan_key)
     cleaned, record = preprocess_mod.preprocess(scan, cfg)
     outliers = preprocess_mod.outlier_rows(scan, cleaned, record, cfg.band)
+    above = preprocess_mod.above_band(scan, record, cfg.band)  # (tall vehicles' roofs: segment)
     store.put_cloud(key, cleaned, extra={"record.json": record.model_dump_json().encode(),
-                                         "outliers.npy": array_bytes(outliers)},
+                                         "outliers.npy": array_bytes(outliers),
+                                         "above_rows.npy": array_bytes(scan.index[above]),
+                                         "above_xyz.npy": array_bytes(scan.xyz[above])},
                     meta={"seconds": record.seconds["total"], "points": len(cleaned)})
     return key
 
@@ -180,14 +183,17 @@ def segment_scan(store_url: str, key: str, pre_key: str, config: dict, filter_co
     s_cfg, f_cfg = SegmentConfig.model_validate(config), FilterConfig.model_validate(filter_config)
     cleaned = store.get_cloud(pre_key)
     rec = PreprocessRecord.model_validate_json(store.get_bytes(pre_key, "record.json"))
+    above = store.get_array(pre_key, "above_xyz.npy")
     t0 = time.perf_counter()
-    bev = rasterize(cleaned.xyz, rec.ground, resolution=s_cfg.resolution)
+    bev = rasterize(cleaned.xyz, rec.ground, resolution=s_cfg.resolution, band=rec.band)
     masks = get_segmenter(s_cfg).segment(bev)
-    found = instances_mod.lift_and_filter(cleaned.xyz, bev, masks, rec.ground, f_cfg)
+    found = instances_mod.lift_and_filter(cleaned.xyz, bev, masks, rec.ground, f_cfg, above=above,
+                                          above_top=rec.roof_top)
     seconds = time.perf_counter() - t0
     docs = [{"id": i.id, "status": "accepted" if i.accepted else "rejected", "reason": i.reason,
              "score": i.score, "confidence": i.confidence, "stats": i.stats.model_dump()} for i in found]
-    rows = {f"i{i.id}": cleaned.index[i.indices] for i in found}
+    scan_rows = np.concatenate([cleaned.index, store.get_array(pre_key, "above_rows.npy")])
+    rows = {f"i{i.id}": scan_rows[i.indices] for i in found}
     buf = io.BytesIO()
     np.savez(buf, **rows)
     pics = {}

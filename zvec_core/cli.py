@@ -292,7 +292,8 @@ def preprocess(
     table.add_row("ceiling", "none found" if rec.ceiling is None else f"{rec.ceiling_height:.3f} m above ground")
     table.add_row("input", f"{c['input']:,}")
     table.add_row("floor and below", f"-{c['ground_and_below']:,}")
-    table.add_row(f"above {cfg.band.max_height:g} m", f"-{c['above_band']:,}")
+    table.add_row(f"above {cfg.band.max_height:g} m", f"-{c['above_band']:,} ({c.get('above_band_for_roofs', 0):,} up to "
+                  f"{rec.roof_top:.2f} m kept aside for tall vehicles' roofs: zvec segment, zvec run)")
     table.add_row("outliers (denoise)", f"-{c['denoise_removed']:,} ({c['outlier_voxels']:,} of {c['voxels']:,} voxels)")
     table.add_row("output", f"{c['output']:,}")
     table.add_row("seconds", f"{rec.seconds['total']:.2f}")
@@ -318,6 +319,7 @@ def segment(
     from .figures import save_bev, save_bev_instances
     from .instances import lift_and_filter
     from .io import file_sha256, format_of, read_cloud
+    from .preprocess import above_band
     from .preprocess import preprocess as run_preprocess
     from .rundir import SEGMENTS_SCHEMA, write_instance_partial, write_json
     from .segment import get_segmenter
@@ -344,16 +346,20 @@ def segment(
         bev = rasterize(cleaned.xyz, rec.ground, resolution=s_cfg.resolution,
                         band=(p_cfg.band.min_height, p_cfg.band.max_height))
         masks = seg_impl.segment(bev)
-        instances = lift_and_filter(cleaned.xyz, bev, masks, rec.ground, f_cfg)
+        above = above_band(cloud, rec, p_cfg.band)  # (tall vehicles' roofs)
+        instances = lift_and_filter(cleaned.xyz, bev, masks, rec.ground, f_cfg, above=cloud.xyz[above],
+                                    above_top=rec.roof_top)
+        # the cloud the instances' indices are into: the band's kept points, then those above
+        segmented = cloud.subset(np.concatenate([np.searchsorted(cloud.index, cleaned.index), above]))
         stages["segment"] = {"seconds": round(time.perf_counter() - t0, 3), "backend": s_cfg.backend,
                              "masks": len(masks), "image_px": list(bev.shape)}
     records = []
     for inst in instances:
         files = {}
         if inst.accepted:
-            files["partial"] = write_instance_partial(out, inst.id, cleaned, inst.indices)
+            files["partial"] = write_instance_partial(out, inst.id, segmented, inst.indices)
         records.append({"id": inst.id, "status": "accepted" if inst.accepted else "rejected",
-                        "reason": inst.reason, "n_points": inst.stats.n_points,
+                        "reason": inst.reason, "n_points": len(inst.indices),
                         "score": round(inst.score, 4), "confidence": inst.confidence,
                         "stats": inst.stats.model_dump(),
                         "files": files})
@@ -382,8 +388,9 @@ def evaluate(
 ) -> None:
     """Score found vehicles against ground truth: instance precision, recall, mean IoU.
 
-    Scored over scan points within the height band (true ground plane), which is what
-    segmentation can see; IoU ≥ 0.5 matches are unique.
+    Scored over the scan points segmentation sees (heights above the true ground plane):
+    the height band, and above it up to the ceiling's clearance, where the vehicles taller
+    than the band take their roofs back from; IoU ≥ 0.5 matches are unique.
 
     Example: zvec eval demo_out/run --truth demo_out/garage.laz
     """
@@ -397,8 +404,12 @@ def evaluate(
         raise ConfigError(f"{truth}: truth has {len(gt.label)} points but the run's input had "
                           f"{doc['input']['points']}")
     found = [instance_point_indices(run, i) for i in insts if i.get("status") != "rejected"]
-    band = doc.get("config", {}).get("preprocess", {}).get("band", {})
+    conf = doc.get("config", {})
+    band = conf.get("preprocess", {}).get("band", {})
     lo, hi = band.get("min_height", 0.05), band.get("max_height", 2.0)
+    if conf.get("filter", {}).get("roof_voxel", 0.1) > 0:  # the roofs above the band, taken back
+        ceiling = doc.get("stages", {}).get("preprocess", {}).get("ceiling_height")
+        hi = band.get("roof_max_height", 3.0) if ceiling is None else ceiling - band.get("roof_clearance", 0.15)
     from .io import read_cloud
 
     scan = read_cloud(doc["input"]["path"]) if Path(doc["input"]["path"]).is_file() else None

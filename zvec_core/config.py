@@ -69,6 +69,14 @@ class BandConfig(_Stage):
     max_height: float = Field(
         2.0, gt=0, description="m; paper: removes points above a vehicle height of 2 m"
     )
+    roof_clearance: float = Field(
+        0.15, ge=0, description="m; the points above the band kept aside for the roofs of vehicles "
+        "taller than it (FilterConfig.roof_voxel) stop this far below the ceiling"
+    )
+    roof_max_height: float = Field(
+        3.0, gt=0, description="m; ... and this high above the ground where no ceiling was found "
+        "(the tallest vans are 2.8–3.0 m)"
+    )
 
     @model_validator(mode="after")
     def _ordered(self):
@@ -263,6 +271,11 @@ class FilterConfig(_Stage):
         "returns make it part of a vehicle rather than one alone")
     max_aspect: float = Field(
         4.0, gt=1, description="longest allowed length / width (ours; a 6 m × 2.1 m van is 2.9)")
+    roof_voxel: float = Field(
+        0.1, ge=0, description="m; an accepted vehicle that reaches the top of the height band takes back "
+        "the points above the band in its footprint's columns that are joined to its top through occupied "
+        "voxels this size — the roof of a vehicle taller than the band (a duct or a sign over it, with air "
+        "between, is not joined); 0 = never")
     elevated_height: float = Field(0.5, ge=0, description="m; a point is 'elevated' above this height")
     tau_ratio: float = Field(0.3, ge=0, le=1, description="minimum share of elevated points ρ")
     tau_std: float = Field(0.15, ge=0, description="m; minimum vertical standard deviation σ_z")

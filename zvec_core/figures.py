@@ -46,7 +46,8 @@ def instances_picture(bev: BEVImage, instances) -> np.ndarray:
     colours = _palette(len(instances))
     rows_cols = []
     for inst, colour in zip(instances, colours):
-        pix = np.unique(bev.pixel_of[inst.indices])
+        band = inst.indices[inst.indices < len(bev.pixel_of)]  # (its roof above the band is over them)
+        pix = np.unique(bev.pixel_of[band])
         r, c = np.divmod(pix, bev.shape[1])
         mask = np.zeros(bev.shape, np.uint8)
         mask[r, c] = 1

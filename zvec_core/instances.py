@@ -53,6 +53,9 @@ class InstanceStats(BaseModel):
     # returns off the vehicle's surface (ghosts) given back to the background after the
     # filter accepted it (:func:`_off_surface_returns`)
     off_surface: int = 0
+    # points above the height band taken in as the vehicle's roof (:func:`_take_roofs`); the
+    # statistics above are the band's, which the filter judged
+    roof: int = 0
 
 
 @dataclass
@@ -302,9 +305,16 @@ def check(stats: InstanceStats, config: FilterConfig) -> str | None:
 
 
 def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], ground: Plane,
-                    config: FilterConfig | None = None) -> list[Instance]:
+                    config: FilterConfig | None = None, above: np.ndarray | None = None,
+                    above_top: float | None = None) -> list[Instance]:
     """Lift every mask to its points and apply the filter; ids follow the order of
-    decreasing point count (largest first), accepted and rejected alike."""
+    decreasing point count (largest first), accepted and rejected alike.
+
+    ``xyz`` is the rasterised cloud (the height band). With ``above`` — (M, 3) points above
+    the band and below the ceiling (:func:`.preprocess.above_band`) — each accepted vehicle
+    taller than the band also takes its roof from them (:func:`_take_roofs`); an instance's
+    index ``len(xyz) + j`` is then ``above[j]``. ``above_top``: the height above the ground
+    they go up to (``PreprocessRecord.roof_top``; their highest when not given)."""
     config = config or FilterConfig()
     given = [(m.mask, m.score) for m in masks]  # (lifted to their points in the threads below)
     # one instance too wide or too long for a vehicle is tried as two, at the emptiest gap
@@ -366,6 +376,9 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         _refuse_sparse_fragments(out, config.min_relative_density)
     if config.ghost_voxel > 0:
         _give_back_off_surface(xyz, out, ground, config)
+    if above is not None:
+        _take_roofs(xyz, np.asarray(above, dtype=np.float64).reshape(-1, 3), out, ground, bev.band[1],
+                    above_top, config)
     return out
 
 
@@ -445,6 +458,153 @@ def _off_surface_returns(p: np.ndarray, voxel: float) -> np.ndarray:
     # start (the 10 M-point benchmark garage's 100 instances: 1.07–1.14 s against 1.23–1.30 s)
     return off_surface(p, spacing, k=_GHOST_K, off_plane=_GHOST_OFF_PLANE, isolation=0, tree=tree,
                        only=alone, workers=1)
+
+
+# ---------------------------------------------------------------------------- roofs above the band
+
+# an accepted instance's points this far below the band's top seed its roof (the side and
+# the roof's edge the band cut)
+_ROOF_SEED = 0.15
+# ... and a point above the band two instances' tops reach goes to the one with more of its
+# top within this (m, on the ground) of it: a strip of a neighbour's side in an instance
+# reaches the neighbour's roof, but the neighbour's own top is there in bulk
+_ROOF_NEAR = 0.5
+# a column whose points reach this close (m) to ``above_top`` (the ceiling's clearance) from
+# the band's top rises to the ceiling: a pillar's or a wall's, and the instance's own points
+# in it seed no roof. The first generator's demo: two cars 1.45 m and 1.51 m tall whose
+# instances held 73 and 90 of the returns of a pillar beside them (their heights read 1.92 m
+# and 1.96 m) took 338 and 378 of its points above the band; 55 and 68 with this rule (the
+# pillar's sparse faces stop short of the clearance in some columns), none with the next
+_ROOF_TO_CEILING = 0.03
+# ... and an instance's top spans at least this (m) along or across its footprint: a vehicle
+# the band cuts is cut along its sides or across its end (≥ 1.6 m); a pillar's face 0.4–0.5 m
+_ROOF_MIN_SPAN = 1.0
+
+
+def _take_roofs(xyz: np.ndarray, above: np.ndarray, instances: list[Instance], ground: Plane,
+                band_top: float, above_top: float | None, config: FilterConfig) -> None:
+    """Give (in place) each accepted instance that reaches the band's top the points above
+    the band that are its roof. ``above`` holds the scan's points above the band and below
+    the ceiling (:func:`.preprocess.above_band`); an instance takes those over its footprint
+    rectangle (grown by one ``FilterConfig.roof_voxel``) that are joined to its top — its
+    points within ``_ROOF_SEED`` of the band's top — through occupied voxels of that size.
+    A duct or a sign hanging over the vehicle with air between is not joined, and a vehicle
+    that stays under the band has no top to join (nor does one whose top spans less than
+    ``_ROOF_MIN_SPAN``: a pillar's returns it holds). Left out are the columns (``roof_voxel``
+    cells on the ground) where other points of the band reach its top and none of the
+    instance's — a pillar or a wall beside the vehicle rising through the band, a
+    neighbour's side — and those whose points rise from the band's top to ``above_top``, the
+    ceiling's clearance (``_ROOF_TO_CEILING``): a pillar's or a wall's. A point two
+    instances could take goes to the one with more of its top near it (two vans' roofs side
+    by side). Its indices for them are ``len(xyz) + row of above``; ghosts among them
+    (:func:`_off_surface_returns`, against the vehicle's points) are left out. The filter's
+    statistics stay those of the band (what Eq. 2 judged); ``stats.roof`` counts the points
+    taken.
+
+    The band (paper: nothing above a vehicle height of 2 m) takes the roof of every vehicle
+    taller than it: on the report split's garages 35 of 126 segmented vehicles, whose
+    completions then scored F@5 cm 0.54 and generated precision 0.28 (0.78 / 0.80 with
+    their points above 2 m given back; README "Segmentation", roofs above the band)."""
+    accepted = [inst for inst in instances if inst.accepted]
+    cell = config.roof_voxel
+    if not accepted or not len(above) or cell <= 0:
+        return
+    plane = leveling_rotation(ground.normal)[:2].T
+    base = band_top - _ROOF_SEED
+    a_xy = above @ plane
+    a_key = _cell_keys(np.floor(a_xy / cell).astype(np.int64))
+    order = np.argsort(a_key, kind="stable")  # (the columns as CSR: their points by key)
+    sorted_key = a_key[order]
+    starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
+    keys, indptr = sorted_key[starts], np.append(starts, len(order))
+    # the columns where the band's top holds points: a column some other thing — a pillar, a
+    # wall, a neighbour — rises through is that thing's above the band too
+    near_top = xyz[ground.height(xyz) > base]
+    band_top_cells = np.unique(_cell_keys(np.floor((near_top @ plane) / cell).astype(np.int64)))
+    # ... and a column whose points rise from the band's top to the highest kept (the
+    # ceiling's clearance) is a pillar's or a wall's: no vehicle stands that close to the ceiling
+    a_h = ground.height(above)[order]
+    col_lo, col_hi = np.minimum.reduceat(a_h, starts), np.maximum.reduceat(a_h, starts)
+    ceiling = a_h.max() if above_top is None else above_top
+    structure = keys[(col_lo <= band_top + cell) & (col_hi >= ceiling - _ROOF_TO_CEILING)]
+
+    def over(inst: Instance) -> tuple[np.ndarray, np.ndarray]:
+        """(its points near the band's top, the rows of ``above`` over its grown rectangle
+        and not in a column another thing rises through)."""
+        p = xyz.take(inst.indices, axis=0)
+        top = p[ground.height(p) > base]
+        top_key = _cell_keys(np.floor((top @ plane) / cell).astype(np.int64))
+        seed = ~np.isin(top_key, structure)  # (a pillar's returns the instance holds seed nothing)
+        top, own = top[seed], np.unique(top_key[seed])
+        c, axes, half = _rectangle(inst.stats)
+        if not len(top) or np.ptp((top @ plane - c) @ axes.T, axis=0).max() < _ROOF_MIN_SPAN:
+            return top[:0], np.zeros(0, np.int64)
+        grown = half + cell
+        corners = c + np.array([[sx, sy] for sx in (-1, 1) for sy in (-1, 1)]) * grown @ axes
+        lo = np.floor(column_min(corners) / cell).astype(np.int64)
+        hi = np.floor(column_max(corners) / cell).astype(np.int64)
+        ix, iy = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1), indexing="ij")
+        want = _cell_keys(np.column_stack([ix.ravel(), iy.ravel()]))
+        at = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
+        rows = gather_csr(indptr, order, at[keys[at] == want])
+        rows = rows[np.all(np.abs((a_xy[rows] - c) @ axes.T) <= grown, axis=1)]
+        other = np.isin(a_key[rows], band_top_cells) & ~np.isin(a_key[rows], own)
+        return top, rows[~other & ~np.isin(a_key[rows], structure)]
+
+    found = _in_threads(over, accepted)
+
+    def joined(k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(rows over instance k joined to its top, how many of its top points are near each):
+        its top and those rows in voxels, labelled by 26-connectivity."""
+        top, rows = found[k]
+        if not len(top) or not len(rows):
+            return rows[:0], np.zeros(0, np.int64)
+        pts = np.concatenate([top, above[rows]])
+        g = np.column_stack([np.floor((pts @ plane) / cell),
+                             np.floor((ground.height(pts) - base) / cell)]).astype(np.int64)
+        g -= column_min(g)
+        occupied = np.zeros(column_max(g) + 1, bool)
+        occupied[g[:, 0], g[:, 1], g[:, 2]] = True
+        label = ndi.label(occupied, structure=np.ones((3, 3, 3), bool))[0][g[:, 0], g[:, 1], g[:, 2]]
+        rows = rows[np.isin(label[len(top):], label[:len(top)])]
+        if not len(rows):
+            return rows, np.zeros(0, np.int64)
+        near = cKDTree(top @ plane).query_ball_point(a_xy[rows], _ROOF_NEAR, return_length=True, workers=1)
+        return rows, np.asarray(near, np.int64)
+
+    claims = _in_threads(joined, list(range(len(accepted))))
+    rows = np.concatenate([r for r, _ in claims])
+    who = np.repeat(np.arange(len(accepted)), [len(r) for r, _ in claims])
+    near = np.concatenate([n for _, n in claims])
+    if not len(rows):
+        return
+    first = np.lexsort((-near, rows))  # (each row to the instance with most of its top near it)
+    keep = first[np.r_[True, rows[first][1:] != rows[first][:-1]]]
+    rows, who = rows[keep], who[keep]
+
+    def roof(k: int) -> np.ndarray:
+        mine = np.sort(rows[who == k])
+        if len(mine) and config.ghost_voxel > 0:
+            p = np.concatenate([xyz.take(accepted[k].indices, axis=0), above[mine]])
+            mine = mine[~_off_surface_returns(p, config.ghost_voxel)[len(p) - len(mine):]]
+        return mine
+
+    for inst, mine in zip(accepted, _in_threads(roof, list(range(len(accepted))))):
+        if len(mine):
+            inst.indices = np.concatenate([inst.indices, len(xyz) + mine])
+            inst.stats.roof = len(mine)
+
+
+def _rectangle(stats: InstanceStats) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centre, (2, 2) axes along and across, half extents) of an instance's footprint."""
+    a = np.radians(stats.yaw_deg)
+    axes = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+    return np.asarray(stats.center_xy, float), axes, np.array([stats.length, stats.width]) / 2
+
+
+def _cell_keys(cells: np.ndarray) -> np.ndarray:
+    """(N,) int64: one key per (N, 2) int64 cell (unique while |coordinate| < 2³¹ cells)."""
+    return cells[:, 0] * (1 << 32) + cells[:, 1]
 
 
 # the fewest accepted instances whose median density is a scene's typical vehicle's

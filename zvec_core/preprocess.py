@@ -35,6 +35,7 @@ from .progress import report
 __all__ = [
     "Plane",
     "PreprocessRecord",
+    "above_band",
     "denoise",
     "detect_outliers",
     "fit_boundary_planes",
@@ -70,6 +71,11 @@ class PreprocessRecord(BaseModel):
     ground: Plane
     ceiling: Plane | None
     ceiling_height: float | None
+    # the height band kept, m above the ground (BandConfig's min_height, max_height)
+    band: tuple[float, float] = (0.05, 2.0)
+    # how high above the ground the points above the band go that are kept for the roofs of
+    # vehicles taller than it (:func:`above_band`)
+    roof_top: float = 3.0
     tilt_deg: float
     counts: dict[str, int]
     seconds: dict[str, float]
@@ -467,6 +473,9 @@ def preprocess(cloud: PointCloud, config: PreprocessConfig | None = None,
         "input": len(cloud),
         "ground_and_below": int(np.count_nonzero(h <= cfg.band.min_height)),
         "above_band": int(np.count_nonzero(h > cfg.band.max_height)),
+        # ... of them kept aside for the roofs of vehicles taller than the band (above_band())
+        "above_band_for_roofs": int(np.count_nonzero((h > cfg.band.max_height)
+                                                     & (h <= _roof_top(info.get("ceiling_height"), cfg.band)))),
         "band": len(band_idx),
         "voxels": dinfo["voxels"],
         "sor_outlier_voxels": dinfo["sor_outliers"],
@@ -477,7 +486,8 @@ def preprocess(cloud: PointCloud, config: PreprocessConfig | None = None,
     }
     record = PreprocessRecord(origin=tuple(cloud.origin.tolist()), ground=ground, ceiling=ceiling,
                               ceiling_height=info.get("ceiling_height"),
-                              tilt_deg=info["tilt_deg"], counts=counts,
+                              band=(cfg.band.min_height, cfg.band.max_height),
+                              roof_top=_roof_top(info.get("ceiling_height"), cfg.band), tilt_deg=info["tilt_deg"], counts=counts,
                               seconds={k: round(v, 4) for k, v in seconds.items()})
     return cleaned, record
 
@@ -489,3 +499,17 @@ def outlier_rows(cloud: PointCloud, cleaned: PointCloud, record: PreprocessRecor
     kept = np.zeros(len(cloud), dtype=bool)
     kept[np.searchsorted(cloud.index, cleaned.index)] = True
     return np.flatnonzero(in_band & ~kept)
+
+
+def above_band(cloud: PointCloud, record: PreprocessRecord, band: BandConfig | None = None) -> np.ndarray:
+    """Rows of ``cloud`` above the height band and below the ceiling by
+    ``band.roof_clearance`` (up to ``band.roof_max_height`` where no ceiling was found):
+    where the roofs of vehicles taller than the band are. Nothing of them is segmented;
+    each accepted vehicle takes back its own (:func:`.instances.lift_and_filter`)."""
+    cfg = band or BandConfig()
+    h = record.ground.height(cloud.xyz)
+    return np.flatnonzero((h > cfg.max_height) & (h <= _roof_top(record.ceiling_height, cfg)))
+
+
+def _roof_top(ceiling_height: float | None, band: BandConfig) -> float:
+    return band.roof_max_height if ceiling_height is None else ceiling_height - band.roof_clearance

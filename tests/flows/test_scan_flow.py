@@ -734,6 +734,42 @@ def test_a_vehicle_seen_at_one_end_is_kept_as_measured_with_nothing_generated(tm
     check_run(tmp_path / "run")
 
 
+def test_a_van_taller_than_the_band_keeps_its_roof_in_every_output(tmp_path):
+    """A 2.4 m van under a 2.8 m ceiling, beside a car: the band (2 m) left the van's roof
+    out of segmentation; it comes back into the van's instance — its partial, its manifest
+    entry's point count, its points' instance id in the completed scene — and the ceiling
+    stays background."""
+    from flows.scan import scan_flow
+    from zvec_core.cloud import PointCloud
+    from zvec_core.io import write_cloud
+
+    from tests.shapes import box_surface
+
+    rng = np.random.default_rng(32)
+    van = box_surface(rng, 30000, [1.0, 1.0, 0.3], [6.2, 3.0, 2.4])
+    car = box_surface(rng, 20000, [1.0, 4.5, 0.3], [5.4, 6.3, 1.5])
+    flat = lambda n, z: np.c_[rng.random((n, 2)) * [10.0, 9.0] - [1.0, 1.0], rng.normal(z, 0.004, n)]  # noqa: E731
+    xyz = np.concatenate([van, car, flat(60000, 0.0), flat(60000, 2.8)])
+    scan = tmp_path / "tall.ply"
+    write_cloud(scan, PointCloud(xyz))
+    m = scan_flow(str(scan), str(tmp_path / "run"), None, str(tmp_path / "store"))
+    done = [d for d in m["instances"] if d["status"] == "completed"]
+    assert len(done) == 2, [(d["status"], d["reason"]) for d in m["instances"]]
+    v = max(done, key=lambda d: d["stats"]["roof"])
+    partial = read_cloud(tmp_path / "run" / v["files"]["partial"])
+    roof = partial.world[:, 2] > 2.0
+    assert v["stats"]["roof"] == roof.sum() >= 0.95 * np.count_nonzero(van[:, 2] > 2.0)
+    assert v["n_points"] == len(partial)
+    assert np.all(partial.attributes["point_index"][roof] < len(van))  # the van's own: no ceiling
+    assert min(d["stats"]["roof"] for d in done) == 0  # the car stays under the band
+    (path,) = (tmp_path / "run").glob("scene_completed.*")  # (the input's format family)
+    scene = read_cloud(path)
+    measured = scene.attributes["completed"] == 0
+    top = measured & (scene.world[:, 2] > 2.0) & (scene.world[:, 2] < 2.6)
+    assert np.all(scene.attributes["instance_id"][top] == v["id"])
+    check_run(tmp_path / "run")
+
+
 def _artifacts_with(store: Path, name: str) -> list[Path]:
     """The artifact folders of the store holding a file ``name`` (which stage made them)."""
     return sorted(p.parent for p in store.glob("*/*/_artifact.json") if artifact_file(p.parent, name))

@@ -11,6 +11,7 @@ from zvec_core.cloud import PointCloud
 from zvec_core.config import BandConfig, DenoiseConfig, PreprocessConfig, load_config
 from zvec_core.errors import ConfigError
 from zvec_core.preprocess import (
+    above_band,
     column_max,
     column_min,
     detect_outliers,
@@ -180,6 +181,11 @@ def test_preprocess_keeps_indices_attributes_and_input(small_garage):
     c = record.counts
     assert c["output"] == len(cleaned) == c["band"] - c["denoise_removed"]
     assert c["input"] == c["ground_and_below"] + c["above_band"] + c["band"]
+    # the points above the band kept for the roofs: above it, below the ceiling's clearance
+    above = above_band(g.cloud, record)
+    assert c["above_band_for_roofs"] == len(above) > 0
+    h = record.ground.height(g.cloud.xyz[above])
+    assert h.min() > record.band[1] and h.max() <= record.roof_top == pytest.approx(record.ceiling_height - 0.15)
     assert set(record.seconds) >= {"planes", "band", "denoise_voxel", "denoise_sor_ror",
                                    "denoise_map_back", "total"}
     json_doc = record.model_dump_json()
@@ -249,3 +255,19 @@ def test_column_bounds_are_numpys_first_axis_min_and_max(shape, dtype):
     a = (np.random.default_rng(0).normal(size=shape) * 100).astype(dtype)
     for ours, ref in ((column_min(a), a.min(axis=0)), (column_max(a), a.max(axis=0))):
         assert ours.dtype == ref.dtype and np.array_equal(ours, ref)
+
+
+def test_without_a_ceiling_the_points_kept_for_roofs_stop_at_the_roof_max_height(rng):
+    """An open deck (no ceiling found): above the band, points up to band.roof_max_height
+    (3 m) are kept for tall vehicles' roofs, a lamp post's top at 3.5 m is not."""
+    floor = np.c_[rng.uniform(0, 20, (60000, 2)), rng.normal(0, 0.005, 60000)]
+    van_top = np.c_[rng.uniform(5, 10, (3000, 2)), rng.uniform(2.0, 2.6, 3000)]
+    post = np.c_[rng.uniform(15, 15.2, (500, 2)), rng.uniform(0.1, 3.6, 500)]
+    cloud = PointCloud(np.concatenate([floor, van_top, post]))
+    _, record = preprocess(cloud)
+    assert record.ceiling is None and record.roof_top == 3.0
+    h = record.ground.height(cloud.xyz)
+    above = above_band(cloud, record)
+    np.testing.assert_array_equal(above, np.flatnonzero((h > 2.0) & (h <= 3.0)))
+    assert record.counts["above_band_for_roofs"] == len(above)
+    assert len(np.intersect1d(above, np.arange(63000, 63500))) < 500 * 1.1 / 3.5

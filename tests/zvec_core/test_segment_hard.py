@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.shapes import box_surface
 from zvec_core.bev import rasterize
 from zvec_core.config import FilterConfig, SegmentConfig
 from zvec_core.instances import check, instance_stats, lift_and_filter, vehicle_confidence
@@ -646,16 +647,6 @@ def test_a_pallet_the_bev_joined_to_a_car_goes_back_to_the_background():
     assert min(yaw, 90 - yaw) < 5  # square to the bay again
 
 
-def _box(rng, n, lo, hi):
-    """Points on the four sides and the top of a box (lo, hi: its corners)."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    p = lo + rng.random((n, 3)) * (hi - lo)
-    face = rng.integers(0, 5, n)
-    for f, (axis, end) in enumerate(((1, lo), (1, hi), (0, lo), (0, hi), (2, hi))):
-        p[face == f, axis] = end[axis]
-    return p
-
-
 @pytest.mark.parametrize("beside, taken", [
     ("trolley", True),  # 1.1 m tall, 0.3 m from the car's side: taken out
     ("tall", False),  # as tall as the car: a neighbour's part, the merge's business
@@ -677,16 +668,16 @@ def _box(rng, n, lo, hi):
 def test_only_lower_things_outside_a_vehicle_are_detached(rng, beside, taken):
     """The rule on one lifted mask holding a 4.5 m × 1.8 m car (1.5 m tall; 2.1 m × 1.2 m
     for the end face) and a thing beside it, and nothing else."""
-    car = _box(rng, 30000, (3.0, 3.0, 0.25), (5.1, 4.2, 1.5) if beside == "end face" else (7.5, 4.8, 1.5))
+    car = box_surface(rng, 30000, (3.0, 3.0, 0.25), (5.1, 4.2, 1.5) if beside == "end face" else (7.5, 4.8, 1.5))
     if beside == "in pieces":  # roof and cabin, boot: 0.2 m apart
-        car = np.concatenate([_box(rng, 12000, (3.0, 3.0, 1.0), (3.8, 4.8, 1.5)),
-                              _box(rng, 8000, (4.0, 3.0, 0.3), (5.5, 4.8, 1.45))])
-    low = _box(rng, 2000, (4.0, 5.1, 0.2), (5.5, 5.7, 1.1))
-    thing = {"trolley": low, "end face": low, "tall": _box(rng, 2000, (4.0, 5.1, 0.3), (5.5, 5.7, 1.5)),
-             "inside": _box(rng, 2000, (4.0, 3.3, 0.02), (4.5, 4.5, 0.06)),
-             "far end": _box(rng, 2000, (7.8, 3.2, 0.3), (8.4, 4.6, 1.0)),
-             "sliver": _box(rng, 2000, (4.0, 5.1, 0.6), (6.0, 5.35, 1.6)),
-             "in pieces": _box(rng, 4000, (2.0, 3.0, 0.3), (2.8, 4.8, 0.9))}[beside]  # the bonnet
+        car = np.concatenate([box_surface(rng, 12000, (3.0, 3.0, 1.0), (3.8, 4.8, 1.5)),
+                              box_surface(rng, 8000, (4.0, 3.0, 0.3), (5.5, 4.8, 1.45))])
+    low = box_surface(rng, 2000, (4.0, 5.1, 0.2), (5.5, 5.7, 1.1))
+    thing = {"trolley": low, "end face": low, "tall": box_surface(rng, 2000, (4.0, 5.1, 0.3), (5.5, 5.7, 1.5)),
+             "inside": box_surface(rng, 2000, (4.0, 3.3, 0.02), (4.5, 4.5, 0.06)),
+             "far end": box_surface(rng, 2000, (7.8, 3.2, 0.3), (8.4, 4.6, 1.0)),
+             "sliver": box_surface(rng, 2000, (4.0, 5.1, 0.6), (6.0, 5.35, 1.6)),
+             "in pieces": box_surface(rng, 4000, (2.0, 3.0, 0.3), (2.8, 4.8, 0.9))}[beside]  # the bonnet
     xyz = np.concatenate([car, thing])
     bev = rasterize(xyz, FLAT, resolution=0.05)
     both = bev.count > 0  # one mask over both, as a hull fill leaves them
@@ -706,8 +697,8 @@ def test_a_motorcycle_as_big_in_the_scan_as_the_car_beside_it_is_taken_out(rng):
     (a development set: an estate with a motorcycle, 46 % background, accepted whole). A part
     lower than any vehicle now goes whatever its share (more than a quarter of a piece was
     never taken out: a merged pair's second vehicle); fails without it."""
-    car = _box(rng, 6500, (1.2, 3.0, 0.1), (3.0, 5.25, 1.5))
-    moto = _box(rng, 5700, (0.2, 6.2, 0.2), (0.9, 7.9, 1.05))
+    car = box_surface(rng, 6500, (1.2, 3.0, 0.1), (3.0, 5.25, 1.5))
+    moto = box_surface(rng, 5700, (0.2, 6.2, 0.2), (0.9, 7.9, 1.05))
     xyz = np.concatenate([car, moto])
     bev = rasterize(xyz, FLAT, resolution=0.05)
     (inst,) = lift_and_filter(xyz, bev, [InstanceMask(bev.count > 0, 1.0, "test")], FLAT,
@@ -725,14 +716,14 @@ def test_a_neighbours_sliver_across_a_tight_gap_goes_but_a_cars_own_side_stays(r
     its far side sparse) keeps both: the empty middle between them is no narrow gap, and
     what would be left is no vehicle."""
     if case == "sides only":
-        near = _box(rng, 6000, (3.0, 3.0, 0.3), (7.5, 3.1, 1.3))
-        far = _box(rng, 1200, (3.0, 4.7, 0.3), (7.5, 4.8, 1.3))
+        near = box_surface(rng, 6000, (3.0, 3.0, 0.3), (7.5, 3.1, 1.3))
+        far = box_surface(rng, 1200, (3.0, 4.7, 0.3), (7.5, 4.8, 1.3))
         xyz = np.concatenate([near, far])
         thing = np.zeros(len(xyz), bool)
         thing[len(near):] = True
     else:
-        car = _box(rng, 30000, (3.0, 3.0, 0.25), (7.5, 4.8, 1.5))
-        sliver = _box(rng, 2000, (4.0, 4.95, 0.6), (6.5, 5.2, 1.6))
+        car = box_surface(rng, 30000, (3.0, 3.0, 0.25), (7.5, 4.8, 1.5))
+        sliver = box_surface(rng, 2000, (4.0, 4.95, 0.6), (6.5, 5.2, 1.6))
         strays = np.c_[np.linspace(4.2, 6.2, 12), np.full(12, 4.87), np.linspace(0.7, 1.4, 12)]
         xyz = np.concatenate([car, strays, sliver])
         thing = np.zeros(len(xyz), bool)
@@ -773,8 +764,8 @@ def test_a_piece_far_sparser_than_the_scenes_vehicles_is_refused(rng, scene):
     (a sparse scanner) keeps them all; so does a scene of too few to know its typical density."""
     n_car = {"dense": 30000, "all sparse": 1500, "few": 30000}[scene]
     count = 3 if scene == "few" else 5
-    parts = [_box(rng, n_car, (3.0 + 2.6 * k, 3.0, 0.25), (4.8 + 2.6 * k, 7.5, 1.5)) for k in range(count)]
-    parts.append(_box(rng, 1500, (3.0 + 2.6 * count, 3.0, 0.25), (4.8 + 2.6 * count, 7.5, 1.5)))
+    parts = [box_surface(rng, n_car, (3.0 + 2.6 * k, 3.0, 0.25), (4.8 + 2.6 * k, 7.5, 1.5)) for k in range(count)]
+    parts.append(box_surface(rng, 1500, (3.0 + 2.6 * count, 3.0, 0.25), (4.8 + 2.6 * count, 7.5, 1.5)))
     xyz, bev, masks, start = _one_mask_each(parts)
     inst = lift_and_filter(xyz, bev, masks, FLAT, FilterConfig())
     sparse = next(i for i in inst if np.all(i.indices >= start[-2]))
@@ -792,10 +783,10 @@ def test_an_end_view_sparser_than_the_scenes_vehicles_is_refused(rng):
     scene's other vehicles. Five cars and a 2.0 m × 1.1 m end-view piece at half their
     returns per m² (a part of a vehicle found in another piece) — refused; at their density
     — kept as an end view."""
-    cars = [_box(rng, 30000, (3.0 + 2.6 * k, 3.0, 0.25), (4.8 + 2.6 * k, 7.5, 1.5)) for k in range(5)]
+    cars = [box_surface(rng, 30000, (3.0 + 2.6 * k, 3.0, 0.25), (4.8 + 2.6 * k, 7.5, 1.5)) for k in range(5)]
     density = 30000 / (1.8 * 4.5)
     for share, kept in ((0.5, False), (1.0, True)):
-        end = _box(rng, int(share * density * 2.0 * 1.1), (16.0, 3.0, 0.3), (18.0, 4.1, 1.45))
+        end = box_surface(rng, int(share * density * 2.0 * 1.1), (16.0, 3.0, 0.3), (18.0, 4.1, 1.45))
         parts = cars + [end]
         xyz, bev, masks, start = _one_mask_each(parts)
         inst = lift_and_filter(xyz, bev, masks, FLAT, FilterConfig())
@@ -812,9 +803,9 @@ def test_the_two_halves_of_a_car_cut_down_its_length_are_one_instance(rng):
     across, each as wide as a vehicle and shallow like an end view (was: both accepted as end
     views, two false vehicles for one car). Lying along the cars' axis side by side, they are
     joined: one instance seen in full, 2.1 m wide. One such piece alone stays an end view."""
-    cars = [_box(rng, 30000, (3.0 + 2.6 * k, 3.0, 0.25), (4.8 + 2.6 * k, 7.5, 1.5)) for k in range(5)]
-    halves = [_box(rng, 8000, (16.0, 3.0, 0.3), (17.0, 5.3, 1.45)),
-              _box(rng, 8000, (17.1, 3.0, 0.3), (18.1, 5.3, 1.45))]
+    cars = [box_surface(rng, 30000, (3.0 + 2.6 * k, 3.0, 0.25), (4.8 + 2.6 * k, 7.5, 1.5)) for k in range(5)]
+    halves = [box_surface(rng, 8000, (16.0, 3.0, 0.3), (17.0, 5.3, 1.45)),
+              box_surface(rng, 8000, (17.1, 3.0, 0.3), (18.1, 5.3, 1.45))]
     xyz, bev, masks, start = _one_mask_each(cars + halves)
     inst = lift_and_filter(xyz, bev, masks, FLAT, FilterConfig())
     assert len(inst) == 6 and all(i.accepted for i in inst)
@@ -835,11 +826,11 @@ def test_a_motorcycle_beside_a_van_seen_as_an_l_leaves_the_van_whole(seed):
     accepted instance). The motorcycle — lower than any vehicle, apart in 3D — now goes before
     the split is tried, and the van is one instance (fails without it)."""
     rng = np.random.default_rng(seed)
-    end = _box(rng, 6000, (0.0, 0.0, 0.3), (2.0, 0.1, 2.0))
-    side = _box(rng, 12000, (1.9, 0.0, 0.3), (2.0, 5.3, 2.0))
+    end = box_surface(rng, 6000, (0.0, 0.0, 0.3), (2.0, 0.1, 2.0))
+    side = box_surface(rng, 12000, (1.9, 0.0, 0.3), (2.0, 5.3, 2.0))
     roof = np.c_[rng.uniform(0, 2, 200), rng.uniform(0, 5.3, 200), np.full(200, 2.0)]
     van = np.concatenate([end, side, roof])
-    moto = _box(rng, 1500, (-0.4, -1.05, 0.2), (0.4, 1.05, 1.1))
+    moto = box_surface(rng, 1500, (-0.4, -1.05, 0.2), (0.4, 1.05, 1.1))
     a = np.radians(40)
     moto[:, :2] = moto[:, :2] @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]]) + [3.4, 3.3]
     xyz = np.concatenate([van, moto])
@@ -862,9 +853,9 @@ def test_an_end_view_whose_only_high_returns_are_a_walls_edge_is_no_vehicle(rng,
     its width, no roof edge across it: refused with that reason (fails without it). A car's
     end seen alone (1.8 m across, 0.6 m deep, its top across it) stays a vehicle."""
     if case == "a car's end":
-        xyz = _box(rng, 3600, (0.0, 0.0, 0.3), (1.8, 0.6, 1.45))
+        xyz = box_surface(rng, 3600, (0.0, 0.0, 0.3), (1.8, 0.6, 1.45))
     else:
-        moto = _box(rng, 3000, (0.05, 0.0, 0.2), (1.65, 0.5, 1.1))
+        moto = box_surface(rng, 3000, (0.05, 0.0, 0.2), (1.65, 0.5, 1.1))
         wall = np.c_[rng.uniform(-0.05, 0.0, 600), rng.uniform(-0.05, 0.55, 600), rng.uniform(0.05, 2.0, 600)]
         xyz = np.concatenate([moto, wall])
     bev = rasterize(xyz, FLAT, resolution=0.05)
@@ -886,7 +877,7 @@ def test_after_its_ghosts_go_an_instance_is_judged_on_what_it_keeps(end_view_min
     instances under 1.3 m wide); where 1.2 m is too shallow for an end view (the setting at
     1.25 m) it is no vehicle without them, and stays as it was (fail without it)."""
     rng = np.random.default_rng(0)
-    end = _box(rng, 30000, (0.0, 0.0, 0.3), (1.8, 1.2, 1.5))
+    end = box_surface(rng, 30000, (0.0, 0.0, 0.3), (1.8, 1.2, 1.5))
     ghosts = np.c_[rng.uniform(0.1, 1.7, 100), rng.uniform(1.3, 1.4, 100), rng.uniform(0.9, 1.4, 100)]
     xyz = np.concatenate([end, ghosts])
     bev = rasterize(xyz, FLAT, resolution=0.05)
@@ -915,11 +906,11 @@ def test_one_side_of_a_vehicle_beside_a_trolley_is_no_vehicle(rng, case):
     rule off, ``detach_voxel`` 0, it is accepted). A car with a pallet beside it (two parts
     too, the tall one 1.8 m wide) stays a vehicle."""
     if case == "a car and a pallet":
-        body = _box(rng, 20000, (0.0, 0.0, 0.3), (4.5, 1.8, 1.5))
-        low = _box(rng, 1500, (1.5, 2.1, 0.1), (2.3, 2.9, 0.4))
+        body = box_surface(rng, 20000, (0.0, 0.0, 0.3), (4.5, 1.8, 1.5))
+        low = box_surface(rng, 1500, (1.5, 2.1, 0.1), (2.3, 2.9, 0.4))
     else:
-        body = _box(rng, 3000, (0.0, 0.0, 0.9), (2.7, 0.12, 1.9))
-        low = _box(rng, 1500, (-0.45, -0.3, 0.1), (0.45, 0.3, 1.0))
+        body = box_surface(rng, 3000, (0.0, 0.0, 0.9), (2.7, 0.12, 1.9))
+        low = box_surface(rng, 1500, (-0.45, -0.3, 0.1), (0.45, 0.3, 1.0))
         a = np.radians(25)
         low[:, :2] = low[:, :2] @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]]) + [1.3, 1.2]
     xyz = np.concatenate([body, low])
@@ -942,7 +933,7 @@ def test_a_thin_thing_beside_an_end_views_side_is_not_its_far_end(rng):
     the footprint's length lies across the vehicle; the detach rule read it along, took the
     board for the van's own far end "in line" and kept it (the end view 2.3 m across). Read
     across, the board is a sliver beside the van and goes (fails without it)."""
-    end = _box(rng, 5000, (0.0, 0.0, 0.3), (1.9, 1.1, 2.0))
+    end = box_surface(rng, 5000, (0.0, 0.0, 0.3), (1.9, 1.1, 2.0))
     board = np.c_[rng.uniform(2.2, 2.3, 400), rng.uniform(0.2, 0.9, 400), rng.uniform(0.1, 1.95, 400)]
     xyz = np.concatenate([end, board])
     bev = rasterize(xyz, FLAT, resolution=0.05)
@@ -950,3 +941,98 @@ def test_a_thin_thing_beside_an_end_views_side_is_not_its_far_end(rng):
     assert inst.accepted and inst.stats.view == "end"
     assert inst.stats.detached == len(board) and inst.indices.max() < len(end)
     assert inst.stats.length == pytest.approx(1.9, abs=0.05)
+
+
+# ---------------------------------------------------------------- roofs above the height band
+
+
+def _split_at_the_band(xyz: np.ndarray, top: float = 2.0, cap: float = 2.65):
+    """(in the band, above it and below the cap): what preprocessing hands the filter."""
+    h = xyz[:, 2]
+    return np.flatnonzero((h > 0.05) & (h <= top)), np.flatnonzero((h > top) & (h <= cap))
+
+
+@pytest.mark.parametrize("case", ["tall van", "van under a duct", "car under a duct", "two vans 0.15 m apart",
+                                  "van 0.15 m from a pillar", "car holding a pillar's returns"])
+def test_a_vehicle_taller_than_the_band_takes_back_its_roof_and_nothing_over_it(rng, case):
+    """The band (paper: nothing above 2 m) cut the roof off every vehicle taller than it (the
+    report split: 35 of 126 segmented vehicles, completed from what was left at F@5 cm 0.54).
+    An accepted vehicle reaching the band's top takes back the points above it that are its
+    roof — joined to its top through occupied voxels — and not a duct 0.25 m over it, nor
+    anything over a car that stays under the band, nor its neighbour's roof, nor the pillar
+    beside it (the report split: 150–700 pillar points in three vans' roofs before the
+    columns a pillar rises through were left out)."""
+    parts = [box_surface(rng, 30000, (0.0, 0.0, 0.1), (5.2, 2.0, 2.4))]  # a 2.4 m van
+    if case in ("car under a duct", "car holding a pillar's returns"):
+        parts = [box_surface(rng, 20000, (0.0, 0.0, 0.1), (4.4, 1.8, 1.5))]
+    if case == "car holding a pillar's returns":  # 0.1 m off its side; its sparse top stops
+        # short of the ceiling's clearance (3 m), and the car's mask takes its near face
+        parts.append(box_surface(rng, 8000, (2.0, 1.9, 0.0), (2.4, 2.3, 2.8)))
+    if case == "two vans 0.15 m apart":
+        parts.append(box_surface(rng, 30000, (0.0, 2.15, 0.1), (5.4, 4.15, 2.3)))
+    if case == "van 0.15 m from a pillar":  # a mirror (its footprint 2.2 m wide), and 0.15 m off its side
+        # a 0.4 m pillar floor to ceiling, its near face inside the footprint's rectangle
+        parts[0] = np.concatenate([parts[0], box_surface(rng, 600, (1.0, 2.0, 1.0), (1.2, 2.2, 1.2))])
+        parts.append(box_surface(rng, 8000, (2.4, 2.15, 0.0), (2.8, 2.55, 2.8)))
+    if "duct" in case:  # along y across the vehicle, its bottom 0.25 m over the van's roof
+        parts.append(_box_points(rng, 4000, (2.0, -1.0, 2.65 if "van" in case else 2.1),
+                                 (2.4, 3.0, 2.8 if "van" in case else 2.3)))
+    xyz = np.concatenate(parts)
+    owner = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
+    band, above = _split_at_the_band(xyz, cap=3.0)
+    bev = rasterize(xyz[band], FLAT, resolution=0.05)
+    vehicles = parts if case == "two vans 0.15 m apart" else parts[:1]
+    masks = []
+    for k in range(len(vehicles)):
+        one = rasterize(xyz[band][owner[band] == k], FLAT, resolution=0.05)
+        mask = np.zeros(bev.shape, bool)  # (the one vehicle's pixels in the scene's image)
+        mine = owner[band] == k
+        if case == "car holding a pillar's returns":
+            mine |= (owner[band] == 1) & (xyz[band][:, 1] < 1.95)
+        rc = np.floor((xyz[band][mine][:, :2] - bev.origin_xy) / 0.05).astype(int)
+        mask[rc[:, 1], rc[:, 0]] = True
+        masks.append(InstanceMask(mask, 1.0, "test"))
+        assert one.count.sum() == np.count_nonzero(owner[band] == k)
+    found = [i for i in lift_and_filter(xyz[band], bev, masks, FLAT, FilterConfig(), above=xyz[above], above_top=3.0)
+             if i.accepted]
+    assert len(found) == len(vehicles)
+    rows = np.concatenate([band, above])
+    for inst in found:
+        mine = owner[rows[inst.indices]]
+        k = int(np.bincount(mine).argmax())
+        taken = rows[inst.indices[inst.indices >= len(band)]]
+        assert inst.stats.roof == len(taken)
+        if case.startswith("car"):
+            assert len(taken) == 0  # the car does not reach the band's top: nothing above is its
+            continue
+        assert np.all(owner[taken] == k)  # no duct, no neighbour's roof
+        own_above = np.count_nonzero(owner[above] == k)
+        assert len(taken) >= 0.95 * own_above, (len(taken), own_above)
+        assert inst.stats.height <= 2.0  # the filter's statistics stay the band's
+
+
+def test_tall_vans_roofs_come_back_into_their_instances_on_a_garage_level():
+    """On a generated level of vans up to 2.6 m tall (ceiling 2.8 m), as the pipeline
+    segments it (preprocess, the band's BEV, the filter, then the points above the band):
+    the accepted instances take most of the vans' returns above 2 m (none before), and
+    what they take is vehicles' (a van's, or a ghost behind its glass), not the walls',
+    pillars' or ceiling's."""
+    from zvec_core.preprocess import above_band
+    from zvec_core.synth._scanner import BACKGROUND
+
+    g = make_level(LevelConfig(seed=5, bays=5, families=("van",), size_scale=(0.6, 1.0), negatives=0,
+                               points=700_000, surface_density=50))
+    cleaned, rec = preprocess(g.cloud)
+    above = above_band(g.cloud, rec)
+    bev = rasterize(cleaned.xyz, rec.ground, resolution=SegmentConfig().resolution)
+    inst = [i for i in lift_and_filter(cleaned.xyz, bev, get_segmenter().segment(bev), rec.ground,
+                                       FilterConfig(), above=g.cloud.xyz[above], above_top=rec.roof_top)
+            if i.accepted]
+    rows = np.concatenate([cleaned.index, above])
+    taken = np.concatenate([rows[i.indices[i.indices >= len(cleaned)]] for i in inst])
+    assert len(np.unique(taken)) == len(taken)  # each point to one instance
+    assert sum(i.stats.roof for i in inst) == len(taken)
+    vans_above = np.count_nonzero(g.label[above] >= 0)
+    assert vans_above > 10_000
+    assert np.count_nonzero(g.label[taken] >= 0) >= 0.85 * vans_above
+    assert np.mean(g.label[taken] == BACKGROUND) < 0.01
