@@ -408,8 +408,7 @@ def evaluate(
     band = conf.get("preprocess", {}).get("band", {})
     lo, hi = band.get("min_height", 0.05), band.get("max_height", 2.0)
     if conf.get("filter", {}).get("roof_voxel", 0.1) > 0:  # the roofs above the band, taken back
-        ceiling = doc.get("stages", {}).get("preprocess", {}).get("ceiling_height")
-        hi = band.get("roof_max_height", 3.0) if ceiling is None else ceiling - band.get("roof_clearance", 0.15)
+        hi = doc.get("stages", {}).get("preprocess", {}).get("roof_top", hi)
     from .io import read_cloud
 
     scan = read_cloud(doc["input"]["path"]) if Path(doc["input"]["path"]).is_file() else None
