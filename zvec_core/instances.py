@@ -53,9 +53,11 @@ class InstanceStats(BaseModel):
     # returns off the vehicle's surface (ghosts) given back to the background after the
     # filter accepted it (:func:`_off_surface_returns`)
     off_surface: int = 0
-    # points above the height band taken in as the vehicle's roof (:func:`_take_roofs`); the
-    # statistics above are the band's, which the filter judged
+    # points above the height band taken in as the vehicle's roof (:func:`_take_roofs`), and
+    # its top above the ground (m, 99.5th percentile; 0 without): the statistics above are the
+    # band's, which the filter judged — a 2.4 m van's ``height`` reads the band's 2 m
     roof: int = 0
+    roof_height: float = 0.0
 
 
 @dataclass
@@ -499,7 +501,7 @@ def _take_roofs(xyz: np.ndarray, above: np.ndarray, instances: list[Instance], g
     by side). Its indices for them are ``len(xyz) + row of above``; ghosts among them
     (:func:`_off_surface_returns`, against the vehicle's points) are left out. The filter's
     statistics stay those of the band (what Eq. 2 judged); ``stats.roof`` counts the points
-    taken.
+    taken, ``stats.roof_height`` is the roof's top.
 
     The band (paper: nothing above a vehicle height of 2 m) takes the roof of every vehicle
     taller than it: on the report split's garages 35 of 126 segmented vehicles, whose
@@ -593,6 +595,7 @@ def _take_roofs(xyz: np.ndarray, above: np.ndarray, instances: list[Instance], g
         if len(mine):
             inst.indices = np.concatenate([inst.indices, len(xyz) + mine])
             inst.stats.roof = len(mine)
+            inst.stats.roof_height = float(np.percentile(ground.height(above[mine]), 99.5))
 
 
 def _rectangle(stats: InstanceStats) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

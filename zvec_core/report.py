@@ -101,7 +101,8 @@ def _vehicle_rows(manifest: dict) -> list[dict]:
             "confidence": _num(inst.get("confidence")), "points": inst.get("n_points"),
             "generated": m.get("n_generated"), "view": st.get("view"),
             "length": _num(st.get("length")), "width": _num(st.get("width")),
-            "height": _num(st.get("height")),
+            # the vehicle's top: its roof's above the band where it took one back, else the band's H
+            "height": _num(max(st.get("height") or 0.0, st["roof_height"]) if st.get("roof_height") else st.get("height")),
             "cd": _num(m.get("chamfer_l1_vs_partial")), "kl": _num(m.get("kl_vs_partial")),
             "smoothness": _num(m.get("surface_smoothness")), "coverage": _num(m.get("voxel_coverage")),
             "seconds": _num(m.get("seconds")), "cache": inst.get("cache"),

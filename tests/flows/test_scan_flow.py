@@ -760,6 +760,11 @@ def test_a_van_taller_than_the_band_keeps_its_roof_in_every_output(tmp_path):
     roof = partial.world[:, 2] > 2.0
     assert v["stats"]["roof"] == roof.sum() >= 0.95 * np.count_nonzero(van[:, 2] > 2.0)
     assert v["n_points"] == len(partial)
+    assert v["stats"]["height"] <= 2.0 and v["stats"]["roof_height"] == pytest.approx(2.4, abs=0.02)
+    from zvec_core.report import summary_markdown
+
+    row = next(r for r in summary_markdown(tmp_path / "run", m).splitlines() if r.startswith(f"| {v['id']} |"))
+    assert " × 2.4" in row  # the report's L × W × H: the van's top, not the band's 2 m
     assert np.all(partial.attributes["point_index"][roof] < len(van))  # the van's own: no ceiling
     assert min(d["stats"]["roof"] for d in done) == 0  # the car stays under the band
     (path,) = (tmp_path / "run").glob("scene_completed.*")  # (the input's format family)

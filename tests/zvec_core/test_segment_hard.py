@@ -1004,11 +1004,13 @@ def test_a_vehicle_taller_than_the_band_takes_back_its_roof_and_nothing_over_it(
         assert inst.stats.roof == len(taken)
         if case.startswith("car"):
             assert len(taken) == 0  # the car does not reach the band's top: nothing above is its
+            assert inst.stats.roof_height == 0.0
             continue
         assert np.all(owner[taken] == k)  # no duct, no neighbour's roof
         own_above = np.count_nonzero(owner[above] == k)
         assert len(taken) >= 0.95 * own_above, (len(taken), own_above)
         assert inst.stats.height <= 2.0  # the filter's statistics stay the band's
+        assert inst.stats.roof_height == pytest.approx(2.4 if k == 0 else 2.3, abs=0.02)
 
 
 def test_tall_vans_roofs_come_back_into_their_instances_on_a_garage_level():
