@@ -538,7 +538,8 @@ def _take_roofs(xyz: np.ndarray, above: np.ndarray, instances: list[Instance], g
         top_key = _cell_keys(np.floor((top @ plane) / cell).astype(np.int64))
         seed = ~np.isin(top_key, structure)  # (a pillar's returns the instance holds seed nothing)
         top, own = top[seed], np.unique(top_key[seed])
-        c, axes, half = _rectangle(inst.stats)
+        c, axes = _frame(inst.stats)
+        half = np.array([inst.stats.length, inst.stats.width]) / 2
         if not len(top) or np.ptp((top @ plane - c) @ axes.T, axis=0).max() < _ROOF_MIN_SPAN:
             return top[:0], np.zeros(0, np.int64)
         grown = half + cell
@@ -596,13 +597,6 @@ def _take_roofs(xyz: np.ndarray, above: np.ndarray, instances: list[Instance], g
             inst.indices = np.concatenate([inst.indices, len(xyz) + mine])
             inst.stats.roof = len(mine)
             inst.stats.roof_height = float(np.percentile(ground.height(above[mine]), 99.5))
-
-
-def _rectangle(stats: InstanceStats) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(centre, (2, 2) axes along and across, half extents) of an instance's footprint."""
-    a = np.radians(stats.yaw_deg)
-    axes = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
-    return np.asarray(stats.center_xy, float), axes, np.array([stats.length, stats.width]) / 2
 
 
 def _cell_keys(cells: np.ndarray) -> np.ndarray:
