@@ -252,6 +252,11 @@ class FilterConfig(_Stage):
         0.05, ge=0, description="m; an accepted instance's returns alone in a voxel this size are tested "
         "against the surface their 10 nearest neighbours show, and those off it by more than two point "
         "spacings — ghost returns from behind glass — go back to the background (0 = never)")
+    shell_gap: float = Field(
+        0.15, ge=0, description="m; inside an accepted vehicle's footprint (0.25 m in from its sides, 0.15 m "
+        "from its ends) and above 0.35 m, a return with this much empty height over it in its 0.1 m "
+        "column lies under the vehicle's shell — seen through the glass, a ghost — and goes back to the "
+        "background (0 = never; a roof rack or a bicycle on the roof hides the roof under it this way)")
     min_relative_density: float = Field(
         0.2, ge=0, lt=1, description="an accepted instance seen in full with fewer returns per m² of footprint "
         "than this share of the median of the scene's accepted instances is fragments, not a vehicle (0 = never)")

@@ -378,9 +378,11 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         _refuse_sparse_fragments(out, config.min_relative_density)
     if config.ghost_voxel > 0:
         _give_back_off_surface(xyz, out, ground, config)
+    above = None if above is None else np.asarray(above, dtype=np.float64).reshape(-1, 3)
     if above is not None:
-        _take_roofs(xyz, np.asarray(above, dtype=np.float64).reshape(-1, 3), out, ground, bev.band[1],
-                    above_top, config)
+        _take_roofs(xyz, above, out, ground, bev.band[1], above_top, config)
+    if config.shell_gap > 0:
+        _give_back_under_shell(xyz, above, out, ground, config)
     return out
 
 
@@ -403,6 +405,7 @@ def _give_back_off_surface(xyz: np.ndarray, instances: list[Instance], ground: P
     accepted = [inst for inst in instances if inst.accepted]
     if not accepted:
         return
+    rot = leveling_rotation(ground.normal)[:2].T
 
     def give_back(inst: Instance) -> tuple[np.ndarray, InstanceStats | None]:
         p = xyz.take(inst.indices, axis=0)
@@ -420,12 +423,19 @@ def _give_back_off_surface(xyz: np.ndarray, instances: list[Instance], ground: P
         # vehicle's end can make its footprint 1.3 m deep and more, a full view's (then it is
         # an end view); one that is no vehicle without them stays as it was (as a vehicle
         # does whose lower things it would take, :func:`_take_out`)
-        if is_end_view(stats, config):
+        became_end = stats.view != "end" and is_end_view(stats, config)
+        if became_end:
             stats.view = "end"
         if check(stats, config) is None:
             inst.indices = inst.indices[~off]
             inst.stats = stats
-            inst.confidence = vehicle_confidence(stats, config)
+            if became_end and config.detach_voxel > 0:
+                # a sliver beside an end face lies along the footprint's length, which the
+                # sliver rule looked across while the ghosts made this a view in full
+                trimmed = _trim_side_sliver(xyz, inst.indices, ground, rot, stats, config)
+                if trimmed is not None:
+                    inst.indices, inst.stats = trimmed
+            inst.confidence = vehicle_confidence(inst.stats, config)
 
 
 # the completer's outlier pass (:func:`.complete._clean.off_surface`: two spacings off the
@@ -460,6 +470,98 @@ def _off_surface_returns(p: np.ndarray, voxel: float) -> np.ndarray:
     # start (the 10 M-point benchmark garage's 100 instances: 1.07–1.14 s against 1.23–1.30 s)
     return off_surface(p, spacing, k=_GHOST_K, off_plane=_GHOST_OFF_PLANE, isolation=0, tree=tree,
                        only=alone, workers=1)
+
+
+# ------------------------------------------------------------------ returns under a vehicle's shell
+
+# A vehicle's footprint, away from its sides and ends and above its underbody, shows only its
+# upper shell — roof, bonnet, boot lid, glass: what lies under that shell with air between was
+# seen through the glass (a ghost return, or the cabin a real scan sees through clear glass,
+# which is no surface to complete either). Alone-in-a-voxel ghosts are tested off the surface
+# (:func:`_off_surface_returns`); in a dense cloud most ghosts share a voxel and pass that test
+# (the report split: 29 % of the ghosts flagged, matched instances' mean IoU 0.896 with them
+# against 0.938 without). The columns (``_SHELL_CELL`` cells of the footprint) inside the
+# margins below, and the returns in them above ``_SHELL_FLOOR`` with ``FilterConfig.shell_gap``
+# of empty height over them, go back to the background. On the tune split's accepted instances
+# (throwaway script on the filter's instances before its ghost passes; the alone-in-a-voxel test
+# with it): 54 % → 68 % of the ghosts flagged for 0.21 % → 0.29 % of the vehicles' own points,
+# matched instances' mean IoU 0.955 → 0.957. Gaps 0.1–0.2 m, side margins 0.2–0.35 m, end
+# margins 0.1–0.2 m and floors 0.25–0.5 m all read 0.956 ± 0.0003 there; these are the middle
+# ones. The margins keep the sides' glass leaning in (the tumblehome), the mirrors, the wheels
+# and the end faces; the floor the underbody a low scanner sees under the bonnet
+_SHELL_CELL = 0.1
+_SHELL_SIDE = 0.25
+_SHELL_END = 0.15
+_SHELL_FLOOR = 0.35
+
+
+def _under_shell(p: np.ndarray, height: np.ndarray, stats: InstanceStats, plane: np.ndarray,
+                 gap: float) -> np.ndarray:
+    """(N,) bool: the returns ``p`` (heights ``height``) of a vehicle with footprint ``stats``
+    that lie under its shell (see above); ``plane``: the levelled frame's (3, 2) projection."""
+    c, axes = _frame(stats)
+    cells = np.floor(((p @ plane - c) @ axes.T) / _SHELL_CELL).astype(np.int64)
+    # a vehicle seen at one end has its length across it: the side margin goes across it too
+    margin = np.array([_SHELL_SIDE, _SHELL_END] if stats.view == "end" else [_SHELL_END, _SHELL_SIDE])
+    inner = np.all(np.abs((cells + 0.5) * _SHELL_CELL) < np.array([stats.length, stats.width]) / 2 - margin,
+                   axis=1)
+    cand = np.flatnonzero(inner)
+    flag = np.zeros(len(p), bool)
+    if len(cand) < 2:
+        return flag
+    # one sort by column, then height (mm): the columns are a vehicle's, a few thousand at most
+    c = cells[cand] - cells[cand].min(axis=0)
+    h_mm = np.clip(np.round(height[cand] * 1000), 0, (1 << 16) - 1).astype(np.int64)
+    key = (c[:, 0] * (int(c[:, 1].max()) + 1) + c[:, 1]) << 16 | h_mm
+    order = np.argsort(key)
+    key = key[order]
+    column, h = key >> 16, (key & 0xFFFF) / 1000.0
+    air = np.r_[np.where(column[1:] == column[:-1], h[1:] - h[:-1], 0.0), 0.0]  # up to the next in its column
+    flag[cand[order]] = (air > gap) & (h > _SHELL_FLOOR)
+    return flag
+
+
+def _give_back_under_shell(xyz: np.ndarray, above: np.ndarray | None, instances: list[Instance],
+                           ground: Plane, config: FilterConfig) -> None:
+    """Take (in place) each accepted instance's returns under its shell (:func:`_under_shell`;
+    its roof above the band included) out of it, counted in ``stats.off_surface``, when what
+    it keeps still passes the filter (:func:`_give_back_off_surface`). Threads as there."""
+    accepted = [inst for inst in instances if inst.accepted]
+    if not accepted:
+        return
+    plane = leveling_rotation(ground.normal)[:2].T
+    n = len(xyz)
+
+    def under(inst: Instance) -> tuple[np.ndarray, InstanceStats | None]:
+        band = inst.indices < n
+        p = np.empty((len(inst.indices), 3))
+        p[band] = xyz.take(inst.indices[band], axis=0)
+        if not band.all():
+            p[~band] = above.take(inst.indices[~band] - n, axis=0)
+        flag = _under_shell(p, ground.height(p), inst.stats, plane, config.shell_gap)
+        if not flag[band].any():
+            return flag, None
+        kept = band & ~flag
+        return flag, _stats_of_kept(xyz, inst.indices[kept], ground, config, inst.stats,
+                                    off_surface=int(np.count_nonzero(flag & band)), points=p[kept])
+
+    for inst, (flag, stats) in zip(accepted, _in_threads(under, accepted)):
+        if not flag.any():
+            continue
+        if stats is None:
+            stats = inst.stats.model_copy()
+        else:  # judged again on what it keeps, as the off-surface pass does
+            if is_end_view(stats, config):
+                stats.view = "end"
+            if check(stats, config) is not None:
+                continue
+        inst.indices = inst.indices[~flag]
+        roof = inst.indices[inst.indices >= n] - n
+        stats.roof = len(roof)
+        stats.off_surface += inst.stats.roof - stats.roof
+        stats.roof_height = float(np.percentile(ground.height(above[roof]), 99.5)) if len(roof) else 0.0
+        inst.stats = stats
+        inst.confidence = vehicle_confidence(stats, config)
 
 
 # ---------------------------------------------------------------------------- roofs above the band
@@ -870,18 +972,18 @@ _SLIVER_THICK = 0.6
 
 def _trim_side_sliver(xyz: np.ndarray, idx: np.ndarray, ground: Plane, rot: np.ndarray,
                       stats: InstanceStats, config: FilterConfig) -> tuple[np.ndarray, InstanceStats] | None:
-    """(indices, stats) of an accepted instance seen in full without the sliver of a neighbour
-    along one of its long edges, or None to keep it as it is. In tight gaps the 3D parts of
+    """(indices, stats) of an accepted instance without the sliver of a neighbour along one of
+    its sides, or None to keep it as it is. In tight gaps the 3D parts of
     :func:`_detach_lower_things` join the neighbour's side and roof edge, seen over the gap, to
     the vehicle; across the footprint the gap is still there: a short run of empty
     ``_SLIVER_BIN`` bins within ``_SLIVER_THICK`` of the edge (trimmed extent), with the
     vehicle's side right inside it. What lies beyond goes back to the background when it is at
-    most a quarter of the points and the rest still passes the filter seen in full."""
-    if stats.view != "full":
-        return None
+    most a quarter of the points and the rest still passes the filter as it was seen. Across a
+    vehicle seen at one end is along its footprint's length: there the sliver is a pillar or a
+    neighbour's end beside its end face."""
     p = xyz.take(idx, axis=0)
     centre, axes = _frame(stats)
-    a = (((p @ rot) - centre) @ axes.T)[:, 1]
+    a = (((p @ rot) - centre) @ axes.T)[:, 0 if stats.view == "end" else 1]
     lo, hi = np.percentile(a, [0.2, 99.8])
     nb = int((hi - lo) / _SLIVER_BIN) + 1
     if nb < 8:

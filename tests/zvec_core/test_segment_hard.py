@@ -540,8 +540,8 @@ def test_ghost_returns_behind_a_vehicles_glass_go_back_to_the_background():
     none of the vehicles' own returns (0.3 %): each accepted instance is the one without the pass less the
     points its ``off_surface`` counts, and its IoU with its vehicle rises."""
     g = make_level(LevelConfig(seed=3, bays=4, ghost_rate=0.25, negatives=0, points=750_000))
-    cleaned, kept = _segment(g)
-    _, whole = _segment(g, FilterConfig(ghost_voxel=0))
+    cleaned, kept = _segment(g, FilterConfig(shell_gap=0))
+    _, whole = _segment(g, FilterConfig(ghost_voxel=0, shell_gap=0))
     label, ghost = g.label[cleaned.index], g.cls[cleaned.index] == LEVEL_CLASSES["ghost"]
     gone_ghosts = gone_own = n_ghosts = n_own = 0
     for a, b in zip(kept, whole):
@@ -569,6 +569,52 @@ def test_ghost_returns_behind_a_vehicles_glass_go_back_to_the_background():
 
     iou = [instance_scores([cleaned.index[i.indices] for i in inst if i.accepted], g.label,
                            domain=cleaned.index)["mean_iou"] for inst in (kept, whole)]
+    assert iou[0] > iou[1] + 0.005, iou
+
+
+@pytest.mark.parametrize("families", [("hatch", "saloon", "suv", "estate", "pickup"), ("van",)])
+def test_ghosts_under_a_vehicles_shell_go_back_and_its_own_returns_stay(families):
+    """In a dense scan most ghosts share a voxel with others and pass the off-surface test.
+    Inside a vehicle's footprint and above its underbody nothing but its shell is seen: the
+    returns there with 0.15 m of air over them in their column go back to the background —
+    ghosts (a van's in its roof above the band too), next to none of the vehicles' own. Each
+    accepted instance is the one without the rule less what ``off_surface`` counts more."""
+    from zvec_core.metrics import instance_scores
+    from zvec_core.preprocess import above_band
+
+    g = make_level(LevelConfig(seed=4, bays=4, families=families, ghost_rate=0.25, negatives=0,
+                               points=900_000, surface_density=50))
+    cleaned, rec = preprocess(g.cloud)
+    above = above_band(g.cloud, rec)
+    bev = rasterize(cleaned.xyz, rec.ground, resolution=SegmentConfig().resolution)
+    masks = get_segmenter().segment(bev)
+    rows = np.concatenate([cleaned.index, above])
+    found = [lift_and_filter(cleaned.xyz, bev, masks, rec.ground, FilterConfig(shell_gap=gap),
+                             above=g.cloud.xyz[above], above_top=rec.roof_top) for gap in (0.15, 0)]
+    ghost = g.cls == LEVEL_CLASSES["ghost"]
+    gone_ghosts = gone_own = n_ghosts = n_own = gone_roof = 0
+    for a, b in zip(*found):
+        assert (a.id, a.accepted) == (b.id, b.accepted)
+        if not a.accepted:
+            continue
+        gone = rows[np.setdiff1d(b.indices, a.indices)]
+        assert np.isin(a.indices, b.indices).all()
+        assert len(gone) == a.stats.off_surface - b.stats.off_surface
+        assert a.stats.roof == np.count_nonzero(a.indices >= len(cleaned))
+        gone_roof += b.stats.roof - a.stats.roof
+        lab = g.label[rows[b.indices]]
+        ids, n = np.unique(lab[lab >= 0], return_counts=True)
+        own = int(ids[np.argmax(n)])
+        gone_ghosts += ghost[gone].sum()
+        n_ghosts += ghost[rows[b.indices]].sum()
+        gone_own += (g.label[gone] == own).sum()
+        n_own += n.max()
+    assert n_ghosts > 1000
+    assert gone_ghosts >= 0.18 * n_ghosts and gone_own <= 0.003 * n_own, (gone_ghosts, n_ghosts, gone_own, n_own)
+    if families == ("van",):
+        assert gone_roof > 100  # (ghosts under a van's roof, above the band)
+    iou = [instance_scores([rows[i.indices] for i in inst if i.accepted], g.label, domain=rows)["mean_iou"]
+           for inst in found]
     assert iou[0] > iou[1] + 0.005, iou
 
 
@@ -894,6 +940,32 @@ def test_after_its_ghosts_go_an_instance_is_judged_on_what_it_keeps(end_view_min
     else:
         assert after.stats == before.stats and after.stats.off_surface == 0
         np.testing.assert_array_equal(after.indices, before.indices)
+
+
+def test_a_pillar_beside_an_end_view_that_its_ghosts_made_deep_goes_once_they_are_gone():
+    """The end of the previous test with a pillar (0.4 m square, as tall as the band) 0.13 m
+    beside it: with its ghosts the instance is a full view 2.3 m long, and the sliver rule
+    looked across its depth. Judged again as an end view once they are gone, across it is
+    along its length: the pillar beyond the gap goes back to the background (on the report
+    split a 5.8 m van's end kept 880 returns of a pillar beside it this way; fails without)."""
+    rng = np.random.default_rng(0)
+    end = box_surface(rng, 30000, (0.0, 0.0, 0.3), (1.8, 1.2, 1.5))
+    ghosts = np.c_[rng.uniform(0.1, 1.7, 100), rng.uniform(1.3, 1.4, 100), rng.uniform(0.9, 1.4, 100)]
+    pillar = box_surface(rng, 4000, (-0.53, 0.0, 0.05), (-0.13, 0.4, 2.0))
+    pillar = pillar[pillar[:, 2] < 2.0]  # (its faces, cut by the band's top)
+    xyz = np.concatenate([end, ghosts, pillar])
+    is_pillar = np.arange(len(xyz)) >= len(end) + len(ghosts)
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+    mask = [InstanceMask(bev.count > 0, 1.0, "test")]
+    (before,) = lift_and_filter(xyz, bev, mask, FLAT, FilterConfig(ghost_voxel=0))
+    (after,) = lift_and_filter(xyz, bev, mask, FLAT)
+    assert before.accepted and before.stats.view == "full" and before.stats.length > 2.2
+    assert is_pillar[before.indices].sum() > 0.9 * is_pillar.sum()
+    assert after.accepted and after.stats.view == "end"
+    assert not is_pillar[after.indices].any()
+    assert after.stats.length == pytest.approx(1.8, abs=0.03) and after.stats.width == pytest.approx(1.2, abs=0.03)
+    assert after.stats.detached == is_pillar.sum()
+    assert after.confidence == vehicle_confidence(after.stats, FilterConfig())
 
 
 @pytest.mark.parametrize("case", ["a van's side and a trolley", "a car and a pallet"])
