@@ -380,7 +380,7 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         _give_back_off_surface(xyz, out, ground, config)
     above = None if above is None else np.asarray(above, dtype=np.float64).reshape(-1, 3)
     if above is not None:
-        _take_roofs(xyz, above, out, ground, bev.band[1], above_top, config)
+        _take_roofs(xyz, above, out, ground, bev, above_top, config)
     if config.shell_gap > 0:
         _give_back_under_shell(xyz, above, out, ground, config)
     return out
@@ -464,7 +464,9 @@ def _off_surface_returns(p: np.ndarray, voxel: float) -> np.ndarray:
     v = flat[order]
     new = np.r_[True, v[1:] != v[:-1]]  # first of its voxel; alone when the next one is too
     alone = np.sort(order[new & np.r_[new[1:], True]])
-    tree = cKDTree(p, balanced_tree=False)  # (exact queries; builds in 0.6 × the time here)
+    # (exact queries; unbalanced, not compacted, 32 points a leaf: builds in 0.35 × the default
+    # time and queries in 0.85 × here, the same neighbours)
+    tree = cKDTree(p, balanced_tree=False, compact_nodes=False, leafsize=32)
     spacing = observed_spacing(p, 8, tree, sample=_GHOST_SPACING_SAMPLE)
     # one thread: a vehicle's few thousand candidates are queried quicker than two threads
     # start (the 10 M-point benchmark garage's 100 instances: 1.07–1.14 s against 1.23–1.30 s)
@@ -583,22 +585,28 @@ _ROOF_TO_CEILING = 0.03
 # ... and an instance's top spans at least this (m) along or across its footprint: a vehicle
 # the band cuts is cut along its sides or across its end (≥ 1.6 m); a pillar's face 0.4–0.5 m
 _ROOF_MIN_SPAN = 1.0
+# a BEV pixel whose lowest point is under this (m) stands on the floor: a pillar, a wall, a
+# trolley — no vehicle's side reaches down there (its body clears the ground; the tyres stand
+# inboard of it)
+_ROOF_STANDING = 0.15
 
 
 def _take_roofs(xyz: np.ndarray, above: np.ndarray, instances: list[Instance], ground: Plane,
-                band_top: float, above_top: float | None, config: FilterConfig) -> None:
+                bev: BEVImage, above_top: float | None, config: FilterConfig) -> None:
     """Give (in place) each accepted instance that reaches the band's top the points above
     the band that are its roof. ``above`` holds the scan's points above the band and below
     the ceiling (:func:`.preprocess.above_band`); an instance takes those over its footprint
-    rectangle (grown by one ``FilterConfig.roof_voxel``) that are joined to its top — its
-    points within ``_ROOF_SEED`` of the band's top — through occupied voxels of that size.
+    rectangle (grown by one ``FilterConfig.roof_voxel``, and along the vehicle up to
+    ``FilterConfig.l_max`` long) that are joined to its top — its points within
+    ``_ROOF_SEED`` of the band's top — through occupied voxels of that size.
     A duct or a sign hanging over the vehicle with air between is not joined, and a vehicle
     that stays under the band has no top to join (nor does one whose top spans less than
     ``_ROOF_MIN_SPAN``: a pillar's returns it holds). Left out are the columns (``roof_voxel``
-    cells on the ground) where other points of the band reach its top and none of the
-    instance's — a pillar or a wall beside the vehicle rising through the band, a
-    neighbour's side — and those whose points rise from the band's top to ``above_top``, the
-    ceiling's clearance (``_ROOF_TO_CEILING``): a pillar's or a wall's. A point two
+    cells on the ground) where the band's top holds another thing's points and none of the
+    instance's — another instance's (a neighbour's side), or a pillar's or a wall's rising
+    through the band from the floor (``_ROOF_STANDING``) — and those whose points rise from
+    the band's top to ``above_top``, the ceiling's clearance (``_ROOF_TO_CEILING``): a
+    pillar's or a wall's. A point two
     instances could take goes to the one with more of its top near it (two vans' roofs side
     by side). Its indices for them are ``len(xyz) + row of above``; ghosts among them
     (:func:`_off_surface_returns`, against the vehicle's points) are left out. The filter's
@@ -614,6 +622,7 @@ def _take_roofs(xyz: np.ndarray, above: np.ndarray, instances: list[Instance], g
     if not accepted or not len(above) or cell <= 0:
         return
     plane = leveling_rotation(ground.normal)[:2].T
+    band_top = bev.band[1]
     base = band_top - _ROOF_SEED
     a_xy = above @ plane
     a_key = _cell_keys(np.floor(a_xy / cell).astype(np.int64))
@@ -621,10 +630,21 @@ def _take_roofs(xyz: np.ndarray, above: np.ndarray, instances: list[Instance], g
     sorted_key = a_key[order]
     starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
     keys, indptr = sorted_key[starts], np.append(starts, len(order))
-    # the columns where the band's top holds points: a column some other thing — a pillar, a
-    # wall, a neighbour — rises through is that thing's above the band too
-    near_top = xyz[ground.height(xyz) > base]
-    band_top_cells = np.unique(_cell_keys(np.floor((near_top @ plane) / cell).astype(np.int64)))
+    # the columns where the band's top holds points of another thing — a pillar, a wall, a
+    # neighbour — that rises through it are that thing's above the band too: points near the
+    # top in an accepted instance, or in a BEV pixel whose points stand on the floor. The rest
+    # near the top (the vehicle's own side seen over a lower neighbour beyond what its instance
+    # holds, its ghosts given back) block nothing
+    near = np.flatnonzero(ground.height(xyz) > base)
+    in_instance = np.zeros(len(xyz), bool)
+    for inst in accepted:
+        in_instance[inst.indices[inst.indices < len(xyz)]] = True
+    pixels, at_pixel = np.unique(bev.pixel_of[near], return_inverse=True)
+    lengths = bev.indptr[pixels + 1] - bev.indptr[pixels]
+    lowest = np.minimum.reduceat(ground.height(xyz[gather_csr(bev.indptr, bev.indices, pixels)]),
+                                 np.r_[0, np.cumsum(lengths)[:-1]]) if len(pixels) else np.zeros(0)
+    blocking = near[in_instance[near] | (lowest[at_pixel] < _ROOF_STANDING)]
+    band_top_cells = np.unique(_cell_keys(np.floor((xyz[blocking] @ plane) / cell).astype(np.int64)))
     # ... and a column whose points rise from the band's top to the highest kept (the
     # ceiling's clearance) is a pillar's or a wall's: no vehicle stands that close to the ceiling
     a_h = ground.height(above)[order]
@@ -645,6 +665,13 @@ def _take_roofs(xyz: np.ndarray, above: np.ndarray, instances: list[Instance], g
         if not len(top) or np.ptp((top @ plane - c) @ axes.T, axis=0).max() < _ROOF_MIN_SPAN:
             return top[:0], np.zeros(0, np.int64)
         grown = half + cell
+        # along the vehicle, as far as the longest one: a tall vehicle's upper side, seen over a
+        # lower neighbour, runs on past the part of it the band showed (its end, a low scanner;
+        # a view in full shorter than any vehicle may lie across it — extending it both ways
+        # there took 2 % more of the low-scanner set's roofs and 1.2 % more foreign points for
+        # the same mean IoU, on tune too: not taken)
+        along = 1 if inst.stats.view == "end" else 0
+        grown[along] += max(0.0, config.l_max - 2 * half[along])
         corners = c + np.array([[sx, sy] for sx in (-1, 1) for sy in (-1, 1)]) * grown @ axes
         lo = np.floor(column_min(corners) / cell).astype(np.int64)
         hi = np.floor(column_max(corners) / cell).astype(np.int64)

@@ -1056,7 +1056,6 @@ def test_a_vehicle_taller_than_the_band_takes_back_its_roof_and_nothing_over_it(
     vehicles = parts if case == "two vans 0.15 m apart" else parts[:1]
     masks = []
     for k in range(len(vehicles)):
-        one = rasterize(xyz[band][owner[band] == k], FLAT, resolution=0.05)
         mask = np.zeros(bev.shape, bool)  # (the one vehicle's pixels in the scene's image)
         mine = owner[band] == k
         if case == "car holding a pillar's returns":
@@ -1064,7 +1063,6 @@ def test_a_vehicle_taller_than_the_band_takes_back_its_roof_and_nothing_over_it(
         rc = np.floor((xyz[band][mine][:, :2] - bev.origin_xy) / 0.05).astype(int)
         mask[rc[:, 1], rc[:, 0]] = True
         masks.append(InstanceMask(mask, 1.0, "test"))
-        assert one.count.sum() == np.count_nonzero(owner[band] == k)
     found = [i for i in lift_and_filter(xyz[band], bev, masks, FLAT, FilterConfig(), above=xyz[above], above_top=3.0)
              if i.accepted]
     assert len(found) == len(vehicles)
@@ -1083,6 +1081,35 @@ def test_a_vehicle_taller_than_the_band_takes_back_its_roof_and_nothing_over_it(
         assert len(taken) >= 0.95 * own_above, (len(taken), own_above)
         assert inst.stats.height <= 2.0  # the filter's statistics stay the band's
         assert inst.stats.roof_height == pytest.approx(2.4 if k == 0 else 2.3, abs=0.02)
+
+
+def test_a_vans_upper_side_seen_over_a_lower_neighbour_comes_back_along_its_length(rng):
+    """A low scanner saw a 5.5 m van at its end only (an end view 1 m deep, its mask) and, over
+    the car beside it, its upper side from 1.6 m up along its whole length. Above the band
+    that side runs 4.5 m past the end view's footprint, and the band's own returns of it
+    (1.6–2 m, in no instance) reach the band's top there: the instance takes it back along
+    the vehicle (as far as ``l_max``), and those returns, which stand on nothing, block no
+    column (fails without either); a pillar standing on the floor beyond its far end still
+    does (the report split: 7 675 of 16 634 missed roof returns lay past their footprints)."""
+    end = box_surface(rng, 15000, (0.0, 0.0, 0.3), (1.0, 2.0, 2.4))
+    side = np.c_[rng.uniform(1.0, 5.5, 8000), np.full(8000, 2.0) + rng.normal(0, 0.005, 8000),
+                 rng.uniform(1.6, 2.4, 8000)]
+    pillar = box_surface(rng, 6000, (5.6, 1.7, 0.0), (6.0, 2.1, 2.8))  # 0.1 m past the van's end
+    xyz = np.concatenate([end, side, pillar])
+    owner = np.repeat([0, 1, 2], [len(end), len(side), len(pillar)])
+    band, above = _split_at_the_band(xyz, cap=3.0)
+    bev = rasterize(xyz[band], FLAT, resolution=0.05)
+    rc = np.floor((xyz[band][owner[band] == 0][:, :2] - bev.origin_xy) / 0.05).astype(int)
+    mask = np.zeros(bev.shape, bool)
+    mask[rc[:, 1], rc[:, 0]] = True
+    (inst,) = [i for i in lift_and_filter(xyz[band], bev, [InstanceMask(mask, 1.0, "test")], FLAT, FilterConfig(),
+                                          above=xyz[above], above_top=3.0) if i.accepted]
+    assert inst.stats.view == "end" and inst.stats.width < 1.1
+    rows = np.concatenate([band, above])
+    taken = rows[inst.indices[inst.indices >= len(band)]]
+    side_above = np.flatnonzero((owner == 1) & (xyz[:, 2] > 2.0))
+    assert np.isin(side_above, taken).mean() >= 0.9
+    assert not np.any(owner[taken] == 2)  # (the pillar's returns above the band stay out)
 
 
 def test_tall_vans_roofs_come_back_into_their_instances_on_a_garage_level():
