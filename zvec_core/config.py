@@ -252,6 +252,11 @@ class FilterConfig(_Stage):
         0.05, ge=0, description="m; an accepted instance's returns alone in a voxel this size are tested "
         "against the surface their 10 nearest neighbours show, and those off it by more than two point "
         "spacings — ghost returns from behind glass — go back to the background (0 = never)")
+    take_inside: bool = Field(
+        True, description="the returns of BEV pixels no mask holds inside an accepted vehicle's footprint "
+        "are its own — the segmenter's pillar rule takes columns of points down a van's side or a tall car's "
+        "glass for a pillar's and leaves them out — and join it, unless their group of pixels stands on the "
+        "floor (a pillar's, a wall's: no vehicle body does)")
     shell_gap: float = Field(
         0.15, ge=0, description="m; inside an accepted vehicle's footprint (0.25 m in from its sides, 0.15 m "
         "from its ends) and above 0.35 m, a return with this much empty height over it in its 0.1 m "

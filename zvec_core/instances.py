@@ -58,6 +58,9 @@ class InstanceStats(BaseModel):
     # band's, which the filter judged — a 2.4 m van's ``height`` reads the band's 2 m
     roof: int = 0
     roof_height: float = 0.0
+    # returns of the band inside its footprint that no mask held, taken in
+    # (:func:`_take_returns_inside`): the pillar rule's columns on its own sides and glass
+    inside: int = 0
 
 
 @dataclass
@@ -378,12 +381,90 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
         _refuse_sparse_fragments(out, config.min_relative_density)
     if config.ghost_voxel > 0:
         _give_back_off_surface(xyz, out, ground, config)
+    if config.take_inside:
+        _take_returns_inside(xyz, bev, masks, out, ground, config)
     above = None if above is None else np.asarray(above, dtype=np.float64).reshape(-1, 3)
     if above is not None:
         _take_roofs(xyz, above, out, ground, bev, above_top, config)
     if config.shell_gap > 0:
         _give_back_under_shell(xyz, above, out, ground, config)
     return out
+
+
+# the widest a pillar or a free-standing column is (m): whether a group of free pixels stands
+# on the floor is looked for this far around an accepted instance's footprint rectangle
+_INSIDE_PAD = 0.5
+
+
+def _take_returns_inside(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask],
+                         instances: list[Instance], ground: Plane, config: FilterConfig) -> None:
+    """Give (in place) each accepted instance the returns of the BEV pixels that no mask
+    holds inside its footprint rectangle, counted in ``stats.inside``, except a group of
+    such pixels (8-connected, looked at ``_INSIDE_PAD`` around the rectangle) in which a
+    pixel's lowest return stands on the floor (``_ROOF_STANDING``: a pillar's or a wall's,
+    whatever the footprint says; no vehicle's body reaches down there). Nothing else stands
+    inside a vehicle's footprint: the segmenter left those pixels out because its pillar
+    rule took them for a pillar's (points down the column and a top near the band's: a
+    van's side seen intermittently, a tall hatch's side glass, the top edge of its
+    windscreen). On the tune split's 2 × 6 scenes (throwaway scripts) 17 % of the matched
+    vehicles' missed returns were in such pixels (1.7 % of their returns); of the returns
+    of such pixels inside an accepted instance's footprint, in groups that do not stand on
+    the floor, 95 % were the vehicle's own, 5 % its ghosts, none a pillar's or a wall's;
+    in groups that do, within 0.25 m of the footprint's edge, 87 % own and 11 % a pillar's
+    beside it. A return two instances could take goes to neither. The instance's statistics
+    are refitted to what it then holds, when those still pass the filter.
+    It runs after the ghost pass (which may trim a pillar's sliver off an instance whose
+    ghosts made it an end view: :func:`_give_back_off_surface`); the shell pass after it
+    tests what it took."""
+    accepted = [inst for inst in instances if inst.accepted]
+    if not accepted:
+        return
+    free = bev.count > 0
+    for m in masks:
+        free &= ~m.mask
+    if not free.any():
+        return
+    rot = leveling_rotation(ground.normal)[:2].T
+    res, (h, w) = bev.resolution, bev.shape
+    pad = int(np.ceil(_INSIDE_PAD / res))
+    taken = []
+    for inst in accepted:
+        st = inst.stats
+        half = np.array([st.length, st.width]) / 2
+        c, axes = _frame(st)
+        corners = c + np.array([[sx, sy] for sx in (-1, 1) for sy in (-1, 1)]) * half @ axes
+        lo = np.floor((corners.min(axis=0) - bev.origin_xy) / res).astype(np.int64) - pad
+        hi = np.floor((corners.max(axis=0) - bev.origin_xy) / res).astype(np.int64) + pad + 1
+        c0, r0, c1, r1 = max(lo[0], 0), max(lo[1], 0), min(hi[0], w), min(hi[1], h)
+        if c1 <= c0 or r1 <= r0 or not free[r0:r1, c0:c1].any():
+            taken.append(np.zeros(0, np.int64))
+            continue
+        window = free[r0:r1, c0:c1]
+        rr, cc = np.nonzero(window)
+        pixels = (rr + r0) * w + (cc + c0)
+        lengths = bev.indptr[pixels + 1] - bev.indptr[pixels]
+        idx = gather_csr(bev.indptr, bev.indices, pixels)  # (grouped by pixel, in that order)
+        p = xyz.take(idx, axis=0)
+        lowest = np.minimum.reduceat(ground.height(p), np.r_[0, np.cumsum(lengths)[:-1]])
+        groups, n = ndi.label(window, structure=np.ones((3, 3)))
+        group = groups[rr, cc]
+        standing = np.zeros(n + 1, bool)
+        standing[group[lowest < _ROOF_STANDING]] = True
+        inside = np.all(np.abs((p @ rot - c) @ axes.T) < half, axis=1)
+        taken.append(idx[inside & ~np.repeat(standing[group], lengths)])
+    every, counts = np.unique(np.concatenate(taken), return_counts=True)
+    contested = every[counts > 1]
+    for inst, idx in zip(accepted, taken):
+        if len(contested) and len(idx):
+            idx = idx[~np.isin(idx, contested)]
+        if not len(idx):
+            continue
+        kept = np.sort(np.concatenate([inst.indices, idx]))  # (no mask held these: none is its)
+        stats = _stats_of_kept(xyz, kept, ground, config, inst.stats)
+        stats.inside += len(idx)
+        if check(stats, config) is None:
+            inst.indices, inst.stats = kept, stats
+            inst.confidence = vehicle_confidence(stats, config)
 
 
 def _in_threads(fn, items: list) -> list:
@@ -954,10 +1035,11 @@ def _stats_of_kept(xyz: np.ndarray, kept: np.ndarray, ground: Plane, config: Fil
                    points: np.ndarray | None = None) -> InstanceStats:
     """The statistics of the points ``kept`` of an instance whose statistics were ``stats``:
     refitted to them, with what the filter knew of it carried over (its view, the points it
-    took out before) and ``detached`` / ``off_surface`` more taken out now. ``points``:
+    took out or in before) and ``detached`` / ``off_surface`` more taken out now. ``points``:
     ``xyz[kept]`` when the caller has them."""
     st = instance_stats(xyz.take(kept, axis=0) if points is None else points, ground, config)
     st.view, st.detached, st.off_surface = stats.view, stats.detached + detached, stats.off_surface + off_surface
+    st.inside = stats.inside
     return st
 
 

@@ -102,7 +102,7 @@ def test_an_instance_reads_the_statistics_of_the_points_it_keeps(segmented, filt
     for i in ghosted:
         fresh = instance_stats(cleaned.xyz[i.indices], rec.ground, FilterConfig())
         assert i.stats == fresh.model_copy(update={"view": i.stats.view, "detached": i.stats.detached,
-                                                   "off_surface": i.stats.off_surface})
+                                                   "off_surface": i.stats.off_surface, "inside": i.stats.inside})
         assert i.confidence == vehicle_confidence(i.stats, FilterConfig())
         assert fresh.n_points == len(i.indices)
 

@@ -540,8 +540,8 @@ def test_ghost_returns_behind_a_vehicles_glass_go_back_to_the_background():
     none of the vehicles' own returns (0.3 %): each accepted instance is the one without the pass less the
     points its ``off_surface`` counts, and its IoU with its vehicle rises."""
     g = make_level(LevelConfig(seed=3, bays=4, ghost_rate=0.25, negatives=0, points=750_000))
-    cleaned, kept = _segment(g, FilterConfig(shell_gap=0))
-    _, whole = _segment(g, FilterConfig(ghost_voxel=0, shell_gap=0))
+    cleaned, kept = _segment(g, FilterConfig(shell_gap=0, take_inside=False))
+    _, whole = _segment(g, FilterConfig(ghost_voxel=0, shell_gap=0, take_inside=False))
     label, ghost = g.label[cleaned.index], g.cls[cleaned.index] == LEVEL_CLASSES["ghost"]
     gone_ghosts = gone_own = n_ghosts = n_own = 0
     for a, b in zip(kept, whole):
@@ -1137,3 +1137,91 @@ def test_tall_vans_roofs_come_back_into_their_instances_on_a_garage_level():
     assert vans_above > 10_000
     assert np.count_nonzero(g.label[taken] >= 0) >= 0.85 * vans_above
     assert np.mean(g.label[taken] == BACKGROUND) < 0.01
+
+
+def test_returns_no_mask_holds_inside_a_vehicle_join_it_and_what_stands_on_the_floor_stays_out():
+    """A 4.5 m × 1.8 m car whose mask lacks groups of its own pixels — as the segmenter's
+    pillar rule leaves out columns of points down its side glass: a 0.4 m patch of its roof
+    deep inside its footprint and a strip along its side at the footprint's edge (both taken
+    back), and, inside its footprint too, a post's pixels whose returns stand on the floor (a
+    pillar's or a wall's whatever the footprint says: not). A pillar 0.15 m beside the car and
+    a sign hanging 0.3 m past its end, in no mask, stay out of it. Without the rule
+    (``take_inside`` off) none is taken."""
+    rng = np.random.default_rng(31)
+    car = box_surface(rng, 30_000, (0.0, 0.0, 0.2), (4.5, 1.8, 1.5))
+    car = np.concatenate([car, _box_points(rng, 2000, [0.5, 0.1, 0.25], [4.0, 1.7, 0.3])])  # its underbody
+    post = _box_points(rng, 600, [3.0, 1.1, 0.05], [3.15, 1.25, 1.2])  # standing inside its footprint
+    pillar = _box_points(rng, 3000, [1.5, 1.95, 0.05], [1.95, 2.4, 2.0])  # 0.15 m beside its side
+    sign = _box_points(rng, 400, [4.8, 0.6, 1.6], [4.9, 1.2, 1.9])  # hanging past its end
+    xyz = np.concatenate([car, post, pillar, sign])
+    bev = rasterize(xyz, FLAT, resolution=0.05)
+
+    def pixels(lo, hi):  # (the pixels over a rectangle of the ground)
+        out = np.zeros(bev.shape, bool)
+        (c0, r0), (c1, r1) = (np.floor((np.asarray(v) - bev.origin_xy) / 0.05).astype(int) for v in (lo, hi))
+        out[r0:r1 + 1, c0:c1 + 1] = True
+        return out
+
+    roof_patch = pixels((2.0, 0.7), (2.4, 1.1))
+    side_strip = pixels((1.0, 1.7), (2.0, 1.8))
+    post_px = pixels((3.0, 1.1), (3.15, 1.25))
+    mask = (pixels((0.0, 0.0), (4.5, 1.8)) & bev.occupied) & ~roof_patch & ~side_strip & ~post_px
+    owner = np.repeat([0, 1, 2, 3], [len(car), len(post), len(pillar), len(sign)])
+
+    def run(take):
+        found = [i for i in lift_and_filter(xyz, bev, [InstanceMask(mask, 1.0, "test")], FLAT,
+                                            FilterConfig(take_inside=take, ghost_voxel=0, shell_gap=0))
+                 if i.accepted]
+        assert len(found) == 1
+        return found[0]
+
+    inst = run(True)
+    held = np.zeros(len(xyz), bool)
+    held[inst.indices] = True
+    at = bev.pixel_of
+    left_out = (owner == 0) & (roof_patch | side_strip).ravel()[at]
+    assert np.count_nonzero((owner == 0) & side_strip.ravel()[at]) > 100
+    assert held[left_out].all()  # its own, deep inside and at the edge
+    assert not held[owner == 1].any()  # standing on the floor
+    assert not held[owner == 2].any() and not held[owner == 3].any()  # outside its footprint
+    assert inst.stats.inside == np.count_nonzero(left_out)
+    assert inst.stats.n_points == len(inst.indices)
+    before = run(False)
+    assert before.stats.inside == 0 and len(inst.indices) == len(before.indices) + inst.stats.inside
+    assert not np.isin(before.indices, np.flatnonzero(left_out)).any()
+
+
+def test_a_garage_levels_vehicle_returns_the_pillar_rule_left_out_come_back_into_them():
+    """On a generated level, as the pipeline segments it: the vehicles' returns in pixels the
+    pillar rule flagged (points down the column of a van's side or a tall car's glass) are
+    in their vehicle's instance with ``take_inside`` (the default; none without), and what
+    the instances take that way is the vehicles' — their own or a ghost behind their glass —
+    not a pillar's or a wall's."""
+    from zvec_core.segment._classical import _pillars
+    from zvec_core.synth._scanner import BACKGROUND
+
+    g = make_level(LevelConfig(seed=4, bays=5, negatives=0, points=700_000))
+    cleaned, rec = preprocess(g.cloud)
+    bev = rasterize(cleaned.xyz, rec.ground, resolution=SegmentConfig().resolution)
+    segmenter = get_segmenter()
+    masks = segmenter.segment(bev)
+    label = g.label[cleaned.index]
+    flagged = _pillars(bev, bev.resolution, segmenter.config).ravel()[bev.pixel_of] & (label >= 0)
+    assert flagged.sum() > 300
+
+    def own_share(take):
+        inst = [i for i in lift_and_filter(cleaned.xyz, bev, masks, rec.ground, FilterConfig(take_inside=take))
+                if i.accepted]
+        holder = np.full(len(label), -1)
+        for k, i in enumerate(inst):
+            holder[i.indices] = k
+        vehicle = np.array([np.bincount(label[i.indices][label[i.indices] >= 0]).argmax() for i in inst])
+        ok = (holder[flagged] >= 0) & (vehicle[np.maximum(holder[flagged], 0)] == label[flagged])
+        return float(np.mean(ok)), inst
+
+    with_rule, inst = own_share(True)
+    without, before = own_share(False)
+    assert without == 0.0 and with_rule >= 0.9
+    added = np.setdiff1d(np.concatenate([i.indices for i in inst]), np.concatenate([i.indices for i in before]))
+    assert sum(i.stats.inside for i in inst) > 300 and len(added) > 300  # (the later passes see the change too)
+    assert np.mean(label[added] >= 0) >= 0.85 and np.mean(label[added] == BACKGROUND) < 0.01
