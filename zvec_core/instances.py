@@ -394,6 +394,10 @@ def lift_and_filter(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask], g
 # the widest a pillar or a free-standing column is (m): whether a group of free pixels stands
 # on the floor is looked for this far around an accepted instance's footprint rectangle
 _INSIDE_PAD = 0.5
+# fewer returns than this — a stray pixel or two — are not worth refitting a vehicle's statistics
+# for (on the 10 M-point benchmark garage 30 of the 43 instances that took any took 1–9; the
+# refits were two thirds of the pass's 0.17 s there)
+_INSIDE_MIN = 10
 
 
 def _take_returns_inside(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMask],
@@ -411,8 +415,9 @@ def _take_returns_inside(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMas
     of such pixels inside an accepted instance's footprint, in groups that do not stand on
     the floor, 95 % were the vehicle's own, 5 % its ghosts, none a pillar's or a wall's;
     in groups that do, within 0.25 m of the footprint's edge, 87 % own and 11 % a pillar's
-    beside it. A return two instances could take goes to neither. The instance's statistics
-    are refitted to what it then holds, when those still pass the filter.
+    beside it. A return two instances could take goes to neither, and fewer than
+    ``_INSIDE_MIN`` are not taken. The instance's statistics are refitted to what it then
+    holds, when those still pass the filter.
     It runs after the ghost pass (which may trim a pillar's sliver off an instance whose
     ghosts made it an end view: :func:`_give_back_off_surface`); the shell pass after it
     tests what it took."""
@@ -457,7 +462,7 @@ def _take_returns_inside(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMas
     for inst, idx in zip(accepted, taken):
         if len(contested) and len(idx):
             idx = idx[~np.isin(idx, contested)]
-        if not len(idx):
+        if len(idx) < _INSIDE_MIN:
             continue
         kept = np.sort(np.concatenate([inst.indices, idx]))  # (no mask held these: none is its)
         stats = _stats_of_kept(xyz, kept, ground, config, inst.stats)
