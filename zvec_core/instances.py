@@ -405,7 +405,7 @@ def _take_returns_inside(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMas
     """Give (in place) each accepted instance the returns of the BEV pixels that no mask
     holds inside its footprint rectangle, counted in ``stats.inside``, except a group of
     such pixels (8-connected, looked at ``_INSIDE_PAD`` around the rectangle) in which a
-    pixel's lowest return stands on the floor (``_ROOF_STANDING``: a pillar's or a wall's,
+    pixel's lowest return stands on the floor (``_STANDING``: a pillar's or a wall's,
     whatever the footprint says; no vehicle's body reaches down there). Nothing else stands
     inside a vehicle's footprint: the segmenter left those pixels out because its pillar
     rule took them for a pillar's (points down the column and a top near the band's: a
@@ -447,14 +447,11 @@ def _take_returns_inside(xyz: np.ndarray, bev: BEVImage, masks: list[InstanceMas
         window = free[r0:r1, c0:c1]
         rr, cc = np.nonzero(window)
         pixels = (rr + r0) * w + (cc + c0)
-        lengths = bev.indptr[pixels + 1] - bev.indptr[pixels]
-        idx = gather_csr(bev.indptr, bev.indices, pixels)  # (grouped by pixel, in that order)
-        p = xyz.take(idx, axis=0)
-        lowest = np.minimum.reduceat(ground.height(p), np.r_[0, np.cumsum(lengths)[:-1]])
+        idx, p, lengths, lowest = _pixel_points(xyz, bev, ground, pixels)
         groups, n = ndi.label(window, structure=np.ones((3, 3)))
         group = groups[rr, cc]
         standing = np.zeros(n + 1, bool)
-        standing[group[lowest < _ROOF_STANDING]] = True
+        standing[group[lowest < _STANDING]] = True
         inside = np.all(np.abs((p @ rot - c) @ axes.T) < half, axis=1)
         taken.append(idx[inside & ~np.repeat(standing[group], lengths)])
     every, counts = np.unique(np.concatenate(taken), return_counts=True)
@@ -674,7 +671,20 @@ _ROOF_MIN_SPAN = 1.0
 # a BEV pixel whose lowest point is under this (m) stands on the floor: a pillar, a wall, a
 # trolley — no vehicle's side reaches down there (its body clears the ground; the tyres stand
 # inboard of it)
-_ROOF_STANDING = 0.15
+_STANDING = 0.15
+
+
+def _pixel_points(xyz: np.ndarray, bev: BEVImage, ground: Plane,
+                  pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The points of BEV ``pixels`` (flat, distinct): their indices grouped by pixel in that
+    order, those points, each pixel's count and each pixel's lowest height above ``ground``
+    (under ``_STANDING``: the pixel stands on the floor)."""
+    lengths = bev.indptr[pixels + 1] - bev.indptr[pixels]
+    idx = gather_csr(bev.indptr, bev.indices, pixels)
+    p = xyz.take(idx, axis=0)
+    lowest = (np.minimum.reduceat(ground.height(p), np.r_[0, np.cumsum(lengths)[:-1]]) if len(pixels)
+              else np.zeros(0))
+    return idx, p, lengths, lowest
 
 
 def _take_roofs(xyz: np.ndarray, above: np.ndarray, instances: list[Instance], ground: Plane,
@@ -690,7 +700,7 @@ def _take_roofs(xyz: np.ndarray, above: np.ndarray, instances: list[Instance], g
     ``_ROOF_MIN_SPAN``: a pillar's returns it holds). Left out are the columns (``roof_voxel``
     cells on the ground) where the band's top holds another thing's points and none of the
     instance's — another instance's (a neighbour's side), or a pillar's or a wall's rising
-    through the band from the floor (``_ROOF_STANDING``) — and those whose points rise from
+    through the band from the floor (``_STANDING``) — and those whose points rise from
     the band's top to ``above_top``, the ceiling's clearance (``_ROOF_TO_CEILING``): a
     pillar's or a wall's. A point two
     instances could take goes to the one with more of its top near it (two vans' roofs side
@@ -726,10 +736,8 @@ def _take_roofs(xyz: np.ndarray, above: np.ndarray, instances: list[Instance], g
     for inst in accepted:
         in_instance[inst.indices[inst.indices < len(xyz)]] = True
     pixels, at_pixel = np.unique(bev.pixel_of[near], return_inverse=True)
-    lengths = bev.indptr[pixels + 1] - bev.indptr[pixels]
-    lowest = np.minimum.reduceat(ground.height(xyz[gather_csr(bev.indptr, bev.indices, pixels)]),
-                                 np.r_[0, np.cumsum(lengths)[:-1]]) if len(pixels) else np.zeros(0)
-    blocking = near[in_instance[near] | (lowest[at_pixel] < _ROOF_STANDING)]
+    lowest = _pixel_points(xyz, bev, ground, pixels)[3]
+    blocking = near[in_instance[near] | (lowest[at_pixel] < _STANDING)]
     band_top_cells = np.unique(_cell_keys(np.floor((xyz[blocking] @ plane) / cell).astype(np.int64)))
     # ... and a column whose points rise from the band's top to the highest kept (the
     # ceiling's clearance) is a pillar's or a wall's: no vehicle stands that close to the ceiling
